@@ -227,12 +227,14 @@ def run(
 
         recorder = Recorder(record, spawn=spawn, params=plant.params, recording_name=name)
 
-    progress = progress_bar(episodes, json_out)
+    done = 0
 
     def on_episode(index: int, episode: EpisodeResult) -> None:
+        nonlocal done
         if recorder is not None:
             recorder.log_episode(index, episode, recorder.next_step)
-        progress.advance(progress.task_ids[0])
+        done += 1
+        set_done(done)
 
     horizon = round(duration / task_spec.dt) if duration is not None else None
     config = LoopConfig(
@@ -240,7 +242,7 @@ def run(
     )
     terminated_by = _exit_on_sigterm()
     try:
-        with progress:
+        with progress_bar("episodes", episodes) as set_done:
             result = run_loop(
                 tgt, ctrl, task_spec, config, on_episode=on_episode, controller_name=name
             )

@@ -2,25 +2,43 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
 from rich.console import Console
 
 err_console = Console(stderr=True)
 
 
-def progress_bar(total: int, quiet: bool):
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+@contextmanager
+def progress_bar(
+    label: str,
+    total: int,
+    show: bool = True,
+    *,
+    fields: dict[str, str] | None = None,
+    transient: bool = True,
+) -> Iterator[Callable[..., None]]:
+    """A rich progress bar on stderr, hidden off a terminal; yields ``update(n, **fields)``.
 
-    progress = Progress(
-        TextColumn("episodes"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
+    ``fields`` maps a name to its format spec, e.g. ``{"loss": ".4f"}``, shown next to the bar and
+    set through ``update(n, loss=...)``. Used by `run`, `eval`, `collect` and `train`.
+    """
+    from rich import progress as rp
+
+    fields = fields or {}
+    columns = [rp.TextColumn(label), rp.BarColumn(), rp.MofNCompleteColumn()]
+    columns += [rp.TextColumn(f"{k} {{task.fields[{k}]:{fmt}}}") for k, fmt in fields.items()]
+    columns += [rp.TimeElapsedColumn(), rp.TimeRemainingColumn()]
+    progress = rp.Progress(
+        *columns,
         console=err_console,
-        transient=True,
-        disable=not err_console.is_terminal,
+        transient=transient,
+        disable=not (show and err_console.is_terminal),
     )
-    progress.add_task("episodes", total=total)
-    return progress
+    bar = progress.add_task(label, total=total, **{k: float("nan") for k in fields})
+    with progress:
+        yield lambda completed, **values: progress.update(bar, completed=completed, **values)
 
 
 def print_summary(s: dict, console: Console) -> None:

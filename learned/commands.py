@@ -92,6 +92,7 @@ def collect(
     Example: ctrlbox collect --task swingup --behavior energy+lqr --episodes 200 --name energy-lqr
     """
     from ctrlbox.learned import collect as col
+    from ctrlbox.learned import ppo as ppo_mod
     from ctrlbox.learned.datasets import (
         DatasetError,
         dataset_id_for,
@@ -137,13 +138,13 @@ def collect(
             policy_dir = Path(tmp) / "behavior_policy"
             if ppo_policy is None:
                 out.print(f"training PPO on {task.value} for {ppo_timesteps} steps ...")
-                policy, replay = col.train_ppo(
+                policy, replay = ppo_mod.train_ppo(
                     task.value, ppo_timesteps, seed, policy_dir, ppo_config
                 )
             else:
                 policy_dir = _saved_policy(ppo_policy)
-                policy, replay = col.load_ppo_policy(policy_dir), []
-            info = col.read_policy_info(policy_dir)
+                policy, replay = ppo_mod.load_ppo_policy(policy_dir), []
+            info = ppo_mod.read_policy_info(policy_dir)
             if info["task"] != task.value:
                 out.print(f"[yellow]note:[/] the policy was trained on {info['task']}")
             extra["behavior_policy"] = info
@@ -151,7 +152,7 @@ def collect(
             if quality is Quality.replay:
                 data = replay
             else:
-                data = col.collect_ppo_expert(policy, task.value, n_episodes, seed, batch_size)
+                data = ppo_mod.collect_ppo_expert(policy, task.value, n_episodes, seed, batch_size)
         extra["collect_cpu_s"] = round(time.process_time() - cpu0, 1)
         extra["collect_wall_s"] = round(time.perf_counter() - wall0, 1)
         try:
@@ -183,7 +184,7 @@ def collect(
 def _ppo_config(n_envs: int, options: list[str] | None) -> Any:
     from ctrlbox.cli import parse_kv
     from ctrlbox.controllers.base import ControllerError, parse_options
-    from ctrlbox.learned.collect import PPOConfig
+    from ctrlbox.learned.ppo import PPOConfig
 
     raw = parse_kv(options, "--ppo-option")
     if "extra" in raw or "n_envs" in raw:

@@ -46,9 +46,9 @@ def train(
     Example: ctrlbox train --model dlstm --dataset ctrlbox/stabilize/lqr-v0 --out runs/dlstm
     """
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from ctrlbox.cli import parse_kv
+    from ctrlbox.cli_output import progress_bar
     from ctrlbox.learned.train import TrainConfig
     from ctrlbox.learned.train import train as run_training
 
@@ -81,20 +81,6 @@ def train(
         model_options=options,
     )
     console = Console(stderr=True)
-    progress = Progress(
-        TextColumn("training"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("loss {task.fields[loss]:.4f}"),
-        TimeElapsedColumn(),
-        console=console,
-        transient=False,
-        disable=not console.is_terminal,
-    )
-    bar = progress.add_task("train", total=epochs * steps_per_epoch, loss=float("nan"))
-
-    def on_step(step: int, loss: float) -> None:
-        progress.update(bar, completed=step, loss=loss)
 
     def on_epoch(row: dict) -> None:
         console.print(
@@ -104,8 +90,11 @@ def train(
         )
 
     try:
-        with progress:
-            curve = run_training(cfg, resume=resume, on_step=on_step, on_epoch=on_epoch)
+        total = epochs * steps_per_epoch
+        with progress_bar("training", total, fields={"loss": ".4f"}, transient=False) as bar:
+            curve = run_training(
+                cfg, resume=resume, on_step=lambda n, loss: bar(n, loss=loss), on_epoch=on_epoch
+            )
     except (ValueError, FileNotFoundError) as exc:
         _fail(str(exc))
     console.print(f"checkpoint: {out}; learning curve: {out / 'learning_curve.json'}")

@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 from ctrlbox.controllers.base import ControlContext
 from ctrlbox.learned import collect as col
 from ctrlbox.learned import datasets as ds
+from ctrlbox.learned import ppo
 from ctrlbox.learned.commands import collect, datasets
 from ctrlbox.model import FurutaModel
 from ctrlbox.registry import make_controller
@@ -172,9 +173,9 @@ def test_classical_expert_swings_up_and_noise_is_the_added_gaussian():
 
 
 def test_tiny_ppo_replay_counts_every_transition_and_policy_reloads(tmp_path):
-    cfg = col.PPOConfig(n_envs=2, n_steps=1536, batch_size=256, n_epochs=1)
-    policy, replay = col.train_ppo("swingup", 3072, 0, tmp_path / "pol", cfg, show_progress=False)
-    info = col.read_policy_info(tmp_path / "pol")
+    cfg = ppo.PPOConfig(n_envs=2, n_steps=1536, batch_size=256, n_epochs=1)
+    policy, replay = ppo.train_ppo("swingup", 3072, 0, tmp_path / "pol", cfg, show_progress=False)
+    info = ppo.read_policy_info(tmp_path / "pol")
     assert info["timesteps_seen"] == 3072
     assert sum(len(e["rewards"]) for e in replay) == 3072
     # Each env ran one full episode (truncated at the horizon) and the start of the next (cut off).
@@ -189,12 +190,12 @@ def test_tiny_ppo_replay_counts_every_transition_and_policy_reloads(tmp_path):
     ds.write_dataset("ctrlbox/swingup/ppo-replay-v0", replay, "swingup", "ppo", "replay")
     assert minari.load_dataset("ctrlbox/swingup/ppo-replay-v0").total_steps == 3072
 
-    loaded = col.load_ppo_policy(tmp_path / "pol")
+    loaded = ppo.load_ppo_policy(tmp_path / "pol")
     obs = observation(np.random.default_rng(0).normal(size=(64, 4)) * [1, 3, 5, 10])
     np.testing.assert_array_equal(
         loaded.predict(obs, deterministic=True)[0], policy.predict(obs, deterministic=True)[0]
     )
-    expert = col.collect_ppo_expert(loaded, "swingup", 2, seed=0, show_progress=False)
+    expert = ppo.collect_ppo_expert(loaded, "swingup", 2, seed=0, show_progress=False)
     assert [e.steps for e in expert] == [1500, 1500]
 
 
