@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
-from ctrlbox.learned.models.tokens import ActionHead, check_compat
+from ctrlbox.learned.models.tokens import ActionHead, WindowPolicy, check_compat
 
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU}
 
@@ -54,7 +54,7 @@ class BCConfig:
         return float(self.max_action)
 
 
-class BehaviourCloning(nn.Module):
+class BehaviourCloning(WindowPolicy):
     """MLP over K stacked states -> action."""
 
     def __init__(self, config: BCConfig) -> None:
@@ -76,42 +76,18 @@ class BehaviourCloning(nn.Module):
             return states
         return states * (attention_mask != 0).to(states.dtype)[..., None]  # (B, L, S)
 
-    def forward(
-        self,
-        states: torch.Tensor,
-        actions: torch.Tensor | None = None,
-        returns_to_go: torch.Tensor | None = None,
-        timesteps: torch.Tensor | None = None,
-        attention_mask: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """Predicted actions (B, L, A), each from the K states ending at its step.
-
-        Parameters
-        ----------
-        states : (B, L, S) float, normalized.
-        actions, returns_to_go, timesteps : ignored (common signature).
-        attention_mask : (B, L) bool or float, 1 for real steps, or None.
-        """
+    def predict(self, states, actions, returns_to_go, timesteps, attention_mask, last_only):
+        """Actions (B, L, A), each from the K states ending at its step (zeros before the first);
+        ``last_only``: (B, 1, A) from the last K states. Reads only ``states`` and the mask."""
         B, L, S = states.shape
         K = self.config.K
         x = self._masked(states, attention_mask)
+        if last_only:
+            x = x[:, -K:]  # (B, min(L, K), S)
+            if L < K:
+                x = torch.cat([x.new_zeros(B, K - L, S), x], dim=1)  # (B, K, S)
+            return self.head(self.mlp(x.reshape(B, 1, K * S)))  # (B, 1, A)
         x = torch.cat([x.new_zeros(B, K - 1, S), x], dim=1)  # (B, L+K-1, S)
         windows = x.unfold(1, K, 1)  # (B, L, S, K): window t ends at step t
         windows = windows.transpose(2, 3).reshape(B, L, K * S)  # (B, L, K·S), oldest first
         return self.head(self.mlp(windows))  # (B, L, A)
-
-    def act(
-        self,
-        states: torch.Tensor,
-        actions: torch.Tensor | None = None,
-        returns_to_go: torch.Tensor | None = None,
-        timesteps: torch.Tensor | None = None,
-        attention_mask: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """The action (B, A) from the last K states (fewer are left-padded with zeros)."""
-        B, L, S = states.shape
-        K = self.config.K
-        x = self._masked(states, attention_mask)[:, -K:]  # (B, min(L, K), S)
-        if L < K:
-            x = torch.cat([x.new_zeros(B, K - L, S), x], dim=1)  # (B, K, S)
-        return self.head(self.mlp(x.reshape(B, K * S)))  # (B, A)

@@ -27,6 +27,7 @@ import torch.nn as nn
 from ctrlbox.learned.models.tokens import (
     ActionHead,
     TokenEmbedding,
+    WindowPolicy,
     check_compat,
     parse_timestep_init,
     real_steps,
@@ -58,7 +59,7 @@ class DLSTMConfig:
         return float(self.max_action)
 
 
-class DecisionLSTM(nn.Module):
+class DecisionLSTM(WindowPolicy):
     """LSTM over (R̂, s, a) tokens; the action at step t is read from the token s_t."""
 
     def __init__(self, config: DLSTMConfig) -> None:
@@ -74,44 +75,19 @@ class DecisionLSTM(nn.Module):
         self.lstm = nn.LSTM(c.hidden, c.hidden, c.n_layer, batch_first=batch_first, dropout=dropout)
         self.head = ActionHead(c.hidden, c.act_dim, c.action_scale)
 
-    def forward(
-        self,
-        states: torch.Tensor,
-        actions: torch.Tensor,
-        returns_to_go: torch.Tensor,
-        timesteps: torch.Tensor,
-        attention_mask: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """Predicted actions (B, K, A) for every step of the window.
-
-        Parameters
-        ----------
-        states : (B, K, S) float, normalized.
-        actions : (B, K, A) float.
-        returns_to_go : (B, K, 1) float.
-        timesteps : (B, K) long (used only with a timestep embedding).
-        attention_mask : (B, K) bool or float, 1 for real steps, left padding, or None.
-        """
+    def predict(self, states, actions, returns_to_go, timesteps, attention_mask, last_only):
+        """See :class:`WindowPolicy`; ``last_only`` leaves out the last action token."""
         x = self.tokens(states, actions, returns_to_go, timesteps)  # (B, T, H), T = 3K
+        if last_only:  # nothing reads the last action token a_K
+            x = x[:, :-1]
         if self.config.compat == "release":
             y, _ = self.lstm(x)  # recurs over B, zero state per token position (defect 1)
             return self.head(y[:, 1::3])  # (B, K, A)
         B, T, H = x.shape
-        n_pad = T - 3 * real_steps(attention_mask, states).sum(dim=1)  # (B,) padded tokens
+        n_pad = 3 * (states.shape[1] - real_steps(attention_mask, states).sum(dim=1))  # (B,)
         pos = torch.arange(T, device=x.device)  # (T,)
         first_real_first = ((pos[None, :] + n_pad[:, None]) % T)[..., None].expand(B, T, H)
         back = ((pos[None, :] - n_pad[:, None]) % T)[..., None].expand(B, T, H)
         y, _ = self.lstm(x.gather(1, first_real_first))  # (B, T, H), zero initial state
         y = y.gather(1, back)  # (B, T, H), real outputs back at their positions
         return self.head(y[:, 1::3])  # state tokens (B, K, H) -> (B, K, A)
-
-    def act(
-        self,
-        states: torch.Tensor,
-        actions: torch.Tensor,
-        returns_to_go: torch.Tensor,
-        timesteps: torch.Tensor,
-        attention_mask: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """The action (B, A) for the last step of the window; arguments as :meth:`forward`."""
-        return self(states, actions, returns_to_go, timesteps, attention_mask)[:, -1]

@@ -29,6 +29,7 @@ import torch.nn as nn
 from ctrlbox.learned.models.tokens import (
     ActionHead,
     TokenEmbedding,
+    WindowPolicy,
     check_compat,
     parse_timestep_init,
     real_steps,
@@ -129,7 +130,7 @@ class Block(nn.Module):
         return x + self.mlp(self.ln_2(x))
 
 
-class DecisionTransformer(nn.Module):
+class DecisionTransformer(WindowPolicy):
     """GPT-2 over (R̂, s, a) tokens; the action at step t is read from the token s_t."""
 
     def __init__(self, config: DTConfig) -> None:
@@ -159,46 +160,8 @@ class DecisionTransformer(nn.Module):
             nn.init.ones_(module.weight)
             nn.init.zeros_(module.bias)
 
-    def forward(
-        self,
-        states: torch.Tensor,
-        actions: torch.Tensor,
-        returns_to_go: torch.Tensor,
-        timesteps: torch.Tensor,
-        attention_mask: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """Predicted actions (B, K, A) for every step of the window.
-
-        Parameters
-        ----------
-        states : (B, K, S) float, normalized.
-        actions : (B, K, A) float.
-        returns_to_go : (B, K, 1) float.
-        timesteps : (B, K) long, in [0, max_ep_len).
-        attention_mask : (B, K) bool or float, 1 for real steps (left padding), or None.
-        """
-        return self._actions(states, actions, returns_to_go, timesteps, attention_mask, False)
-
-    def act(
-        self,
-        states: torch.Tensor,
-        actions: torch.Tensor,
-        returns_to_go: torch.Tensor,
-        timesteps: torch.Tensor,
-        attention_mask: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """The action (B, A) for the last step of the window; arguments as :meth:`forward`."""
-        return self._actions(states, actions, returns_to_go, timesteps, attention_mask, True)[:, 0]
-
-    def _actions(
-        self,
-        states: torch.Tensor,
-        actions: torch.Tensor,
-        returns_to_go: torch.Tensor,
-        timesteps: torch.Tensor,
-        attention_mask: torch.Tensor | None,
-        last_only: bool,
-    ) -> torch.Tensor:
+    def predict(self, states, actions, returns_to_go, timesteps, attention_mask, last_only):
+        """See :class:`WindowPolicy`; ``last_only`` computes the last state token only."""
         x = self.drop(self.tokens(states, actions, returns_to_go, timesteps))  # (B, 3K, H)
         real = real_steps(attention_mask, states).repeat_interleave(3, dim=1)  # (B, 3K)
         if last_only:  # nothing attends to the last action token a_K: leave it out

@@ -1,4 +1,4 @@
-"""The pieces DT and DLSTM share: the (R̂, s, a) token embedding and the action head.
+"""The pieces the models share: the policy interface, the (R̂, s, a) tokens and the action head.
 
 Written once, as in the original Decision Transformer (kzl/decision-transformer) and the
 released Decision LSTM (max7born/decision-lstm): each modality has its own linear embedding to
@@ -135,6 +135,41 @@ class TokenEmbedding(nn.Module):
                 f"timesteps must lie in [0, {self.max_ep_len - 1}] (the timestep embedding "
                 f"covers max_ep_len={self.max_ep_len} steps), got [{lo}, {hi}]"
             )
+
+
+Tensor = torch.Tensor
+
+
+class WindowPolicy(nn.Module):
+    """The interface of DT, DLSTM and BC: actions from a window of K steps.
+
+    Arguments of :meth:`forward` and :meth:`act`: ``states`` (B, K, S) float, normalized;
+    ``actions`` (B, K, A); ``returns_to_go`` (B, K, 1); ``timesteps`` (B, K) long, in
+    [0, max_ep_len); ``attention_mask`` (B, K) bool or float, 1 for real steps (left padding), or
+    None. A model ignores what it does not read (BC reads the states only). Subclasses implement
+    :meth:`predict`.
+    """
+
+    def forward(
+        self, states: Tensor, actions: Tensor | None = None, returns_to_go: Tensor | None = None,
+        timesteps: Tensor | None = None, attention_mask: Tensor | None = None,
+    ) -> Tensor:  # fmt: skip
+        """Predicted actions (B, K, A), one for every step of the window."""
+        return self.predict(states, actions, returns_to_go, timesteps, attention_mask, False)
+
+    def act(
+        self, states: Tensor, actions: Tensor | None = None, returns_to_go: Tensor | None = None,
+        timesteps: Tensor | None = None, attention_mask: Tensor | None = None,
+    ) -> Tensor:  # fmt: skip
+        """The action (B, A) for the last step of the window."""
+        return self.predict(states, actions, returns_to_go, timesteps, attention_mask, True)[:, -1]
+
+    def predict(
+        self, states: Tensor, actions: Tensor | None, returns_to_go: Tensor | None,
+        timesteps: Tensor | None, attention_mask: Tensor | None, last_only: bool,
+    ) -> Tensor:  # fmt: skip
+        """(B, K, A) predicted actions; with ``last_only`` at least the last one, e.g. (B, 1, A)."""
+        raise NotImplementedError
 
 
 class ActionHead(nn.Module):
