@@ -43,7 +43,7 @@ def bench_learned(calls: int = CALLS, train_steps: int = TRAIN_STEPS) -> list[Ro
     from ctrlbox.controllers.base import ControlContext
     from ctrlbox.learned.models import make_model
     from ctrlbox.learned.sampling import Trajectory, WindowSampler, fit_normalization
-    from ctrlbox.learned.train import PAPER_BATCH, train_step
+    from ctrlbox.learned.train import PAPER_BATCH, keep_freed_memory, train_step
     from ctrlbox.registry import make_controller
 
     threads = torch.get_num_threads()
@@ -98,6 +98,7 @@ def bench_learned(calls: int = CALLS, train_steps: int = TRAIN_STEPS) -> list[Ro
             for _ in range(4)
         ]
         norm = fit_normalization(trajectories)
+        keep_freed_memory()  # as `ctrlbox train` does on the CPU
         for kind in ("bc", "dlstm", "dt"):
             torch.manual_seed(0)
             model, config = make_model(kind)
@@ -118,7 +119,7 @@ def bench_learned(calls: int = CALLS, train_steps: int = TRAIN_STEPS) -> list[Ro
                     f"{kind} (batch {PAPER_BATCH[kind]})",
                     "steps/s",
                     Stat.of(rate),
-                    note="one CPU thread",
+                    note="one CPU thread, malloc keeps freed memory",
                 )
             )
     torch.set_num_threads(threads)

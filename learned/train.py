@@ -61,6 +61,28 @@ def resolve_device(name: str) -> str:
     return name
 
 
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc keep freed blocks for reuse instead of unmapping them; True if it did.
+
+    The LSTM's backward allocates and frees buffers of a few MB every step. Above glibc's mmap
+    threshold each one is a fresh mapping, zero-filled page by page on first touch: on the project's
+    2-core VM a fifth of DLSTM's training time went to those page faults (5.2 steps/s with them,
+    6.6 without). Raising the mmap and trim thresholds (32 MB, 1 GB) keeps the blocks in the heap.
+    A no-op elsewhere (other C libraries, other systems).
+    """
+    import ctypes
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's malloc.h
+    return bool(mallopt(m_mmap_threshold, 32 << 20)) and bool(mallopt(m_trim_threshold, 1 << 30))
+
+
 def train(
     cfg: TrainConfig,
     resume: bool = False,
@@ -85,6 +107,8 @@ def train(
     device = resolve_device(cfg.device)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
+    if device == "cpu":
+        keep_freed_memory()
     out = Path(cfg.out)
     info = dataset_info(cfg.dataset)
     trajectories = trajectories_from_episodes(load_episodes(cfg.dataset))
