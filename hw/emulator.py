@@ -27,108 +27,20 @@ import termios
 import time
 import tty
 from collections import deque
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ctrlbox.hw import dialect
+from ctrlbox.hw.emulator_config import EmulatorConfig, EmulatorStats
 from ctrlbox.hw.link import DEVICE_SYSTEM_ID, FdStream, Link
 from ctrlbox.loop import sleep_until
 
 PROTOCOL_VERSION = 1
-INITIAL_STATES = ("hanging", "upright")
 LOG_HEADER = "device_time_s,event,seq,voltage,enable\n"
 log = logging.getLogger(__name__)
 QUEUE_CAP = 3072  # bytes; the slave's queue length saturates at the line discipline's 4 KiB
-
-
-@dataclass
-class EmulatorConfig:
-    """What the emulated rig is and which faults it injects.
-
-    Parameters
-    ----------
-    rate_hz : FURUTA_STATE rate, Hz; the plant steps ``1 / rate_hz`` per state.
-    drop : probability that a state message is not sent (its ``seq`` is still used up).
-    corrupt : probability that an outgoing frame (any message) has one random byte flipped.
-    delay_ms : state messages leave this long after they were sampled, ms.
-    disconnect_after : seconds after power-up to close the port and exit (a yanked cable).
-    watchdog_ms : zero the motor when no command arrives for this long while enabled, ms.
-    initial : ``"hanging"`` or ``"upright"`` (alpha = pi exactly), at rest, arm at 0. The
-        encoders read 0 hanging, as if they had been zeroed there: upright is half a turn.
-    alpha_offset : added to the initial pendulum angle, rad (breaks the upright's symmetry).
-    voltage_limit : commands are clamped to +-voltage_limit, V.
-    counts_per_rev : encoder resolution (both joints), counts per revolution.
-    seed : seed of the fault injection (None: fresh entropy).
-    params : plant parameter preset (``FurutaParams.preset``).
-    backend : plant evaluation, ``"auto"`` (compiled C when a compiler is found) or ``"vm"``.
-    backlog_s : unread output older than this is flushed, s (see the module docstring).
-    """
-
-    rate_hz: float = 250.0
-    drop: float = 0.0
-    corrupt: float = 0.0
-    delay_ms: float = 0.0
-    disconnect_after: float | None = None
-    watchdog_ms: int = 50
-    initial: str = "hanging"
-    alpha_offset: float = 0.0
-    voltage_limit: float = 5.0
-    counts_per_rev: int = 2048
-    seed: int | None = None
-    params: str = "paper"
-    backend: str = "auto"
-    backlog_s: float = 0.25
-
-    def __post_init__(self) -> None:
-        after = self.disconnect_after
-        rules = {  # field: (valid, what it must be); written so that NaN fails too
-            "rate_hz": (0 < self.rate_hz <= 10_000, "in (0, 10000] Hz"),
-            "drop": (0 <= self.drop <= 1, "a probability in [0, 1]"),
-            "corrupt": (0 <= self.corrupt <= 1, "a probability in [0, 1]"),
-            "delay_ms": (0 <= self.delay_ms < math.inf, ">= 0 ms"),
-            "disconnect_after": (after is None or 0 < after < math.inf, "> 0 s or None"),
-            "watchdog_ms": (1 <= self.watchdog_ms <= 65535, "in [1, 65535] ms"),
-            "initial": (self.initial in INITIAL_STATES, f"one of {', '.join(INITIAL_STATES)}"),
-            "voltage_limit": (0 < self.voltage_limit < math.inf, "> 0 V"),
-            "counts_per_rev": (1 <= self.counts_per_rev <= 65535, "in [1, 65535]"),
-            "backlog_s": (self.backlog_s > 0, "> 0 s"),
-        }
-        problems = [
-            f"{name} must be {rule}, got {getattr(self, name)!r}"
-            for name, (valid, rule) in rules.items()
-            if not valid
-        ]
-        if problems:
-            raise ValueError("; ".join(problems))
-
-
-@dataclass
-class EmulatorStats:
-    """What happened since power-up."""
-
-    ticks: int = 0
-    states_sent: int = 0
-    states_dropped: int = 0  # injected drops
-    states_stale: int = 0  # not sent: sampled more than backlog_s before the emulator got to them
-    frames_corrupted: int = 0
-    frames_lost: int = 0  # the pty's buffer was full
-    backlog_flushes: int = 0
-    missed_ticks: int = 0  # ticks that started more than one period late
-    commands: int = 0
-    bad_commands: int = 0
-    watchdog_trips: int = 0
-    lateness_us: deque[float] = field(default_factory=lambda: deque(maxlen=1 << 16))
-
-    def summary(self) -> dict[str, Any]:
-        """The counters and tick lateness (wake-up after the grid) p50 / p99 / max in µs."""
-        out = {k: v for k, v in asdict(self).items() if k != "lateness_us"}
-        late = np.asarray(self.lateness_us) if self.lateness_us else np.zeros(1)
-        p50, p99 = np.percentile(late, [50, 99])
-        out["lateness_us"] = {"p50": float(p50), "p99": float(p99), "max": float(late.max())}
-        return out
 
 
 class _DeviceStream(FdStream):
