@@ -105,7 +105,8 @@ def _parse_id(dataset_id: str) -> tuple[str | None, str, int]:
     except (ValueError, TypeError):
         raise DatasetError(
             f"invalid dataset id {dataset_id!r}: ids look like namespace/name-vN, "
-            "e.g. ctrlbox/swingup/ppo-expert-v0"
+            "e.g. ctrlbox/swingup/ppo-expert-v0, and a name holds only letters, digits, '-' "
+            "and '_' (Minari's rule; no '.')"
         ) from None
 
 

@@ -143,6 +143,8 @@ def test_unknown_id_lists_the_existing_ones_and_corruption_is_reported(minari_ro
         ds.load_episodes("ctrlbox/swingup/nope-v0")
     with pytest.raises(ds.DatasetError, match="invalid dataset id"):
         ds.dataset_id_for("swingup", "bad name!")
+    with pytest.raises(ds.DatasetError, match="only letters, digits, '-' and '_'"):
+        ds.dataset_id_for("swingup", "noise0.5")  # the message says what a name may hold
     assert ds.dataset_id_for("swingup", "ppo-expert") == "ctrlbox/swingup/ppo-expert-v0"
     assert ds.dataset_id_for("swingup", "ppo-expert-v3") == "ctrlbox/swingup/ppo-expert-v3"
     for arrow_file in (minari_root / "ctrlbox/swingup/a-v0/data").rglob("*.arrow"):
