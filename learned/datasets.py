@@ -7,22 +7,9 @@ ctrlbox is installed ``recover_environment()`` builds our gymnasium environment.
 Ids follow Minari's ``namespace/name-vN`` rule; ctrlbox names its datasets
 ``ctrlbox/<task>/<name>-v<N>`` (see :func:`dataset_id_for`), e.g. ``ctrlbox/swingup/ppo-expert-v0``.
 
-One episode of T steps, as stored (and as :func:`load_episodes` returns it):
-
-| key | shape, dtype | meaning |
-|---|---|---|
-| observations | (T+1, 6) float32 | ``[cos θ, sin θ, cos α, sin α, θ̇, α̇]`` before each step, after |
-| actions | (T, 1) float32 | the command the environment received (V, before arm limit and clamp) |
-| rewards | (T,) float64 | reward of each step |
-| terminations | (T,) bool | the state left the termination box (last step only) |
-| truncations | (T,) bool | the episode reached the horizon, or was cut off (last step only) |
-| states | (T+1, 4) float64 | true state ``(θ, α, θ̇, α̇)``, stored as Minari info ``x`` |
-| infos | dict of (T+1, ...) | further per-step infos, e.g. ``voltage`` (T+1, 1) |
-
-Infos follow the environment's convention: entry 0 belongs to the reset, entry t+1 to step t (so
-``infos["voltage"][0]`` is 0). Minari 0.5.4's arrow reader cannot decode 1-D info arrays, so every
-info is stored at least 2-D. The ctrlbox metadata (task, behaviour, quality, returns, and what the
-collector adds) is kept under the key ``"ctrlbox"`` of the dataset's ``metadata.json``.
+An episode's arrays are laid out as :mod:`ctrlbox.learned.episodes` describes. The ctrlbox
+metadata (task, behaviour, quality, returns, and what the collector adds) is kept under the key
+``"ctrlbox"`` of the dataset's ``metadata.json``.
 
 A write never leaves a half-written dataset: Minari builds it under a hidden temporary root in the
 same folder (Minari and :func:`list_datasets` skip hidden folders), it is read back, and the
@@ -47,8 +34,9 @@ from typing import Any
 import numpy as np
 
 import ctrlbox
+from ctrlbox.learned.episodes import DatasetError, check_episode, trajectory_quality
 from ctrlbox.results import EpisodeResult
-from ctrlbox.tasks import get_task, observation
+from ctrlbox.tasks import get_task
 from ctrlbox.tasks.envs import ENV_IDS
 
 NAMESPACE = "ctrlbox"
@@ -56,10 +44,6 @@ METADATA_KEY = "ctrlbox"
 DATA_FORMAT = "arrow"  # Minari's default, HDF5, needs h5py
 QUALITIES = ("expert", "replay")
 _TMP_PREFIX = ".ctrlbox-tmp-"
-
-
-class DatasetError(ValueError):
-    """A dataset could not be written or read (wrong id, shapes, or a corrupt folder)."""
 
 
 class DatasetNotFoundError(DatasetError, LookupError):
@@ -124,77 +108,6 @@ def _minari_root(root: Path) -> Iterator[None]:
             os.environ["MINARI_DATASETS_PATH"] = old
 
 
-# ---------------------------------------------------------------------- episodes
-def episode_from_result(result: EpisodeResult, horizon: int) -> dict[str, Any]:
-    """A dataset episode from the control loop's :class:`EpisodeResult` (``horizon`` in steps)."""
-    T = result.steps
-    truncations = np.zeros(T, dtype=bool)
-    terminations = np.zeros(T, dtype=bool)
-    if T:
-        terminations[-1] = result.terminated
-        truncations[-1] = horizon <= T
-    voltage = np.zeros((T + 1, 1))
-    voltage[1:, 0] = result.applied
-    return {
-        "observations": observation(result.states),
-        "actions": np.asarray(result.actions, dtype=np.float32).reshape(T, 1),
-        "rewards": np.asarray(result.rewards, dtype=np.float64),
-        "terminations": terminations,
-        "truncations": truncations,
-        "states": np.asarray(result.states, dtype=np.float64),
-        "infos": {"voltage": voltage},
-    }
-
-
-# Per-episode arrays: (rows beyond T, shape of a row, dtype).
-_ARRAYS = {
-    "observations": (1, (6,), np.float32),
-    "actions": (0, (1,), np.float32),
-    "rewards": (0, (), np.float64),
-    "terminations": (0, (), bool),
-    "truncations": (0, (), bool),
-    "states": (1, (4,), np.float64),
-}
-
-
-def _checked(index: int, ep: Mapping[str, Any] | EpisodeResult, horizon: int) -> dict[str, Any]:
-    if isinstance(ep, EpisodeResult):
-        ep = episode_from_result(ep, horizon)
-    missing = sorted(set(_ARRAYS) - set(ep))
-    if missing:
-        raise DatasetError(f"episode {index} lacks {', '.join(missing)}")
-    T = len(ep["rewards"])
-    if T < 1:
-        raise DatasetError(f"episode {index} has no steps")
-    out: dict[str, Any] = {"infos": {}}
-    for key, (extra, row, dtype) in _ARRAYS.items():
-        value = np.asarray(ep[key], dtype=dtype)
-        if key == "actions" and value.shape == (T,):
-            value = value.reshape(T, 1)
-        if value.shape != (T + extra, *row):
-            raise DatasetError(
-                f"episode {index}: {key} must have shape {(T + extra, *row)}, got {value.shape}"
-            )
-        out[key] = value
-    for key, value in dict(ep.get("infos") or {}).items():
-        value = np.asarray(value)
-        if key == "x" or value.shape[:1] != (T + 1,):
-            raise DatasetError(
-                f"episode {index}: info {key!r} must have T+1 = {T + 1} rows (and x is taken by "
-                f"the states), got shape {value.shape}"
-            )
-        out["infos"][key] = value.reshape(T + 1, -1) if value.ndim == 1 else value
-    return out
-
-
-def trajectory_quality(returns: Sequence[float] | np.ndarray) -> float:
-    """TQ: the mean episode return over the best one (NaN without a positive best return)."""
-    returns = np.asarray(returns, dtype=float)
-    if returns.size == 0 or not np.max(returns) > 0:
-        return float("nan")
-    return float(np.mean(returns) / np.max(returns))
-
-
 # ---------------------------------------------------------------------- writing
 def write_dataset(
     dataset_id: str,
@@ -221,7 +134,7 @@ def write_dataset(
     namespace, _, _ = _parse_id(dataset_id)
     if not episodes:
         raise DatasetError("a dataset needs at least one episode")
-    checked = [_checked(i, ep, spec.horizon) for i, ep in enumerate(episodes)]
+    checked = [check_episode(i, ep, spec.horizon) for i, ep in enumerate(episodes)]
     root = dataset_root()
     final = root / dataset_id
     if final.exists() and not overwrite:
