@@ -59,10 +59,17 @@ def print_summary(s: dict, console: Console) -> None:
         "handover switches", f"{sum(switches)} (episodes with any: {sum(map(bool, switches))})"
     )
     lat = s["latency_us"]
+    batch = s.get("batch_size") or 1
+    per = f" (a step of all {batch})" if batch > 1 else ""
     table.add_row(
-        "latency p50 / p99 / max", f"{lat['p50']:.1f} / {lat['p99']:.1f} / {lat['max']:.0f} µs"
+        f"latency p50 / p99 / max{per}",
+        f"{lat['p50']:.1f} / {lat['p99']:.1f} / {lat['max']:.0f} µs",
     )
-    table.add_row("deadline misses", str(s["deadline_misses"]))
+    # Unpaced, a miss is a step whose computation took longer than the control period.
+    paced = s.get("jitter_us") is not None
+    table.add_row(
+        "deadline misses" + ("" if paced else " (compute > period)"), str(s["deadline_misses"])
+    )
     if s.get("jitter_us"):
         jit = s["jitter_us"]
         table.add_row(
