@@ -83,6 +83,7 @@ class PPOConfig:
     activation: str = "tanh"
     log_std_init: float = 0.0
     reward_scale: float = 1.0  # PPO learns from reward × this; the data keep the true reward
+    threads: int = 1  # torch CPU threads; 0 leaves torch's setting (two spin against a busy core)
     extra: dict[str, Any] = field(default_factory=dict)  # further PPO(...) keywords
 
     def __post_init__(self) -> None:
@@ -200,7 +201,7 @@ def train_ppo(
 ) -> tuple[Any, list[dict[str, Any]]]:
     """Train PPO on ``task`` and save the policy in ``out_dir``; return it and the replay episodes.
 
-    The replay episodes (dicts in the layout of :mod:`ctrlbox.learned.datasets`) hold every
+    The replay episodes (dicts in the layout of :mod:`ctrlbox.learned.episodes`) hold every
     transition of training, ``model.num_timesteps`` of them.
     """
     import torch
@@ -209,6 +210,8 @@ def train_ppo(
     from stable_baselines3.common.env_util import make_vec_env
 
     cfg = config or PPOConfig()
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
     spec = get_task(task)
     env = make_vec_env(
         ENV_IDS[spec.name],
