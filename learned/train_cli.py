@@ -29,7 +29,11 @@ def train(
     batch_size: Annotated[int, typer.Option(help="Batch size (0: the paper's, 64 / BC 128).")] = 0,
     lr: Annotated[float, typer.Option(help="AdamW learning rate.")] = 3e-5,
     warmup_steps: Annotated[
-        int, typer.Option(help="Linear learning-rate warm-up, steps.")
+        int,
+        typer.Option(
+            help="Linear learning-rate warm-up, steps (the DT recipe's 10000). A budget shorter "
+            "than the warm-up never reaches the full rate: for 6000 steps, 1000 is a good choice."
+        ),
     ] = 10_000,
     eval_episodes: Annotated[int, typer.Option(help="Evaluation episodes per epoch.")] = 30,
     target_return: Annotated[
