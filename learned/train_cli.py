@@ -85,6 +85,13 @@ def train(
         model_options=options,
     )
     console = Console(stderr=True)
+    budget = epochs * steps_per_epoch
+    if warmup_steps > budget:
+        console.print(
+            f"[yellow]note:[/] the warm-up ({warmup_steps} steps) is longer than the budget "
+            f"({budget}): the learning rate peaks at {budget / warmup_steps:.0%} of --lr "
+            f"(try --warmup-steps {max(1, budget // 6)})"
+        )
 
     def on_epoch(row: dict) -> None:
         console.print(
@@ -94,8 +101,7 @@ def train(
         )
 
     try:
-        total = epochs * steps_per_epoch
-        with progress_bar("training", total, fields={"loss": ".4f"}, transient=False) as bar:
+        with progress_bar("training", budget, fields={"loss": ".4f"}, transient=False) as bar:
             curve = run_training(
                 cfg, resume=resume, on_step=lambda n, loss: bar(n, loss=loss), on_epoch=on_epoch
             )
