@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.ctrlbox-installed
 PYTHON ?= python3
 
-.PHONY: setup demo test test-slow bench lint format clean
+.PHONY: setup demo test test-slow bench acceptance-learned lint format clean
 
 # torch==2.13.0 (the CPU build) must come first: anything that pulls torch later
 # (stable-baselines3) would otherwise fetch a multi-GB CUDA build.
@@ -30,6 +30,10 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/run.py
+
+# The learned-policy acceptance runs: hours of CPU (a GPU is used when there is one).
+acceptance-learned: $(STAMP)
+	BIN=$(VENV)/bin scripts/learned_acceptance.sh
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
