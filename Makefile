@@ -28,8 +28,9 @@ test: $(STAMP) lint
 test-slow: $(STAMP)
 	$(PY) -m pytest -m slow
 
+# BENCH="--only learned" (or env, rollout, controllers) runs a part; BENCH=--quick a short pass.
 bench: $(STAMP)
-	$(PY) benchmarks/run.py
+	$(PY) benchmarks/run.py $(BENCH)
 
 # The learned-policy acceptance runs: hours of CPU (a GPU is used when there is one).
 acceptance-learned: $(STAMP)

@@ -21,11 +21,27 @@ from bench_learned import bench_learned
 from bench_rollout import bench_rollout
 from timing import Row, format_table
 
+PARTS = {
+    "env": bench_env,
+    "rollout": bench_rollout,
+    "controllers": bench_controllers,
+    "learned": bench_learned,
+}
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="few repeats, small batches")
+    parser.add_argument(
+        "--only",
+        default=",".join(PARTS),
+        help=f"comma-separated parts to run, of {', '.join(PARTS)} (default: all)",
+    )
     args = parser.parse_args(argv)
+    only = [p.strip() for p in args.only.split(",") if p.strip()]
+    unknown = sorted(set(only) - set(PARTS))
+    if unknown:
+        parser.error(f"unknown part(s) {', '.join(unknown)}; valid: {', '.join(PARTS)}")
 
     import casadi
     import gymnasium
@@ -36,16 +52,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     t0 = time.perf_counter()
     rows: list[Row] = []
-    if args.quick:
-        rows += bench_env(repeats=3)
-        rows += bench_rollout(batch_sizes=(1, 100), repeats=3)
-        rows += bench_controllers(calls=1000)
-        rows += bench_learned(calls=100, train_steps=2)
-    else:
-        rows += bench_env()
-        rows += bench_rollout()
-        rows += bench_controllers()
-        rows += bench_learned()
+    quick = {
+        "env": dict(repeats=3),
+        "rollout": dict(batch_sizes=(1, 100), repeats=3),
+        "controllers": dict(calls=1000),
+        "learned": dict(calls=100, train_steps=2),
+    }
+    for part in PARTS:
+        if part in only:
+            rows += PARTS[part](**(quick[part] if args.quick else {}))
     print(format_table(rows))
     print(f"total {time.perf_counter() - t0:.1f} s")
     return 0
