@@ -29,6 +29,8 @@ class LearnedOptions:
     onnx_path : the exported model for ``runtime=onnx``; default ``<checkpoint>/policy.onnx``.
     threads : torch intra-op threads for this process (1 gives the steadiest per-step latency
         on a rig); 0 leaves torch's setting alone.
+    zero_action_inputs : a diagnostic: the model is shown zeros instead of its past actions, which
+        measures how much a DT or DLSTM copies its own previous commands (BC reads no actions).
     """
 
     checkpoint: str = ""
@@ -36,6 +38,7 @@ class LearnedOptions:
     runtime: str = "torch"
     onnx_path: str = ""
     threads: int = 0
+    zero_action_inputs: bool = False
 
 
 class LearnedController(ControllerBase):
@@ -119,7 +122,8 @@ class LearnedController(ControllerBase):
         return action[:, 0].astype(float)
 
     def _act(self) -> np.ndarray:
-        args = (self._states, self._actions, self._rtg, self._timesteps, self._mask)
+        actions = np.zeros_like(self._actions) if self.options.zero_action_inputs else self._actions
+        args = (self._states, actions, self._rtg, self._timesteps, self._mask)
         if self._onnx is not None:
             return np.concatenate(
                 [

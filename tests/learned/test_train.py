@@ -96,3 +96,33 @@ def test_return_to_go_is_decremented_by_each_reward(dataset, tmp_path):
     ctrl(x, np.array([0.004, 0.002]))
     np.testing.assert_allclose(ctrl._rtg[:, -2:, 0], [[5.0, 4.996], [5.0, 4.998]], rtol=1e-6)
     assert list(ctrl._timesteps[0, -2:]) == [0, 1]
+
+
+def test_zero_action_inputs_shows_the_model_zeros_for_its_past_actions(dataset, tmp_path):
+    import torch
+
+    from ctrlbox.learned.train import train
+
+    out = tmp_path / "dlstm"
+    train(config(dataset, out, model="dlstm", epochs=1))
+    ctx = ControlContext(FurutaModel(), 0.004, task="stabilize")
+    normal = make_controller("dlstm", ctx, checkpoint=str(out))
+    zeroed = make_controller("dlstm", ctx, checkpoint=str(out), zero_action_inputs=True)
+    x = np.array([[0.3, np.pi - 0.2, 1.0, -2.0]])
+    for ctrl in (normal, zeroed):
+        ctrl.reset(1)
+        for _ in range(6):
+            u = ctrl(x, np.array([0.003]))
+        ctrl.last = u
+
+    def act(ctrl, actions):
+        args = (ctrl._states, actions, ctrl._rtg, ctrl._timesteps, ctrl._mask)
+        with torch.inference_mode():
+            return ctrl.model.act(*(torch.from_numpy(a) for a in args)).numpy()[:, 0]
+
+    seen = normal._actions.copy()
+    seen[:, -1] = 0.0  # the newest action is not known when it is computed
+    np.testing.assert_allclose(normal.last, act(normal, seen), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(zeroed.last, act(zeroed, np.zeros_like(seen)), rtol=1e-5, atol=1e-6)
+    assert np.abs(zeroed._actions[:, :-1]).max() > 0  # its own past commands were not zero
+    assert not np.allclose(normal.last, zeroed.last)  # and the model reads them
