@@ -115,6 +115,7 @@ def save_checkpoint(
     try:
         for name, data in files.items():
             _write_file(tmp / name, data)
+        _keep_other_files(folder, tmp, set(files) | {TRAINING_FILE})
         _replace_folder(tmp, folder)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -164,6 +165,20 @@ def _refuse_overwriting_other_things(folder: Path) -> None:
         raise CheckpointError(
             f"{folder} exists and is not a ctrlbox checkpoint; not overwriting it"
         )
+
+
+def _keep_other_files(folder: Path, tmp: Path, own: set[str]) -> None:
+    """Carry what else lives in the folder (learning curve, an exported policy.onnx) into the new
+    one, hard-linked where the file system allows; the checkpoint's own files are replaced."""
+    if not folder.is_dir():
+        return
+    for path in folder.iterdir():
+        if path.name in own or not path.is_file() or path.is_symlink():
+            continue
+        try:
+            os.link(path, tmp / path.name)
+        except OSError:
+            shutil.copy2(path, tmp / path.name)
 
 
 def _write_file(path: Path, data: bytes) -> None:

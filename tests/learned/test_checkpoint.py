@@ -241,6 +241,18 @@ def test_replacing_a_checkpoint_replaces_it(saved, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ck"]
 
 
+def test_replacing_a_checkpoint_keeps_the_files_beside_it(saved):
+    # The learning curve and an exported policy.onnx live in the checkpoint folder: the next
+    # epoch's save must not delete them (a stale training state is dropped, not carried).
+    (saved / "learning_curve.json").write_text("[1]")
+    (saved / "policy.onnx").write_bytes(b"onnx bytes")
+    save_checkpoint(saved, *tiny("bc", seed=3), meta(step=5000))
+    assert (saved / "learning_curve.json").read_text() == "[1]"
+    assert (saved / "policy.onnx").read_bytes() == b"onnx bytes"
+    assert load_checkpoint(saved, expect_kind="bc")[2]["step"] == 5000
+    assert not (saved / ckpt.TRAINING_FILE).exists()
+
+
 def test_a_folder_that_is_not_a_checkpoint_is_not_overwritten(tmp_path):
     run = tmp_path / "runs"
     run.mkdir()
