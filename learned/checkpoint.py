@@ -12,9 +12,10 @@ Layout of a checkpoint folder::
 
 Writes are atomic: everything is written into a temporary folder next to the target, flushed,
 and renamed into place. An existing checkpoint is renamed away first, the new one renamed in,
-and only then the old one deleted; if the second rename fails the old one is put back. The
-whole folder is replaced: other files in it (an exported ``policy.onnx``, which would be stale)
-go too. A crash between the two renames leaves both complete folders (``.NAME.old-*`` and
+and only then the old one deleted; if the second rename fails the old one is put back
+(:func:`ctrlbox.atomic.replace_folder`). Other files in the folder (the learning curve, an
+exported ``policy.onnx``, which records the weights' SHA-256 it came from) are carried into the
+new folder. A crash between the two renames leaves both complete folders (``.NAME.old-*`` and
 ``.NAME.tmp-*``) next to the target, and :func:`load_checkpoint` says so.
 
 Loading refuses, with :class:`CheckpointError` and the reason, anything that does not fit:
@@ -31,7 +32,6 @@ import json
 import os
 import shutil
 import tempfile
-import uuid
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,7 @@ import torch
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
+from ctrlbox.atomic import replace_folder, write_synced
 from ctrlbox.learned.models import MODELS, kind_of, make_config
 
 FORMAT = "ctrlbox-checkpoint"
@@ -114,9 +115,9 @@ def save_checkpoint(
     tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.tmp-", dir=folder.parent))
     try:
         for name, data in files.items():
-            _write_file(tmp / name, data)
+            write_synced(tmp / name, data)
         _keep_other_files(folder, tmp, set(files) | {TRAINING_FILE})
-        _replace_folder(tmp, folder)
+        replace_folder(tmp, folder)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -179,38 +180,6 @@ def _keep_other_files(folder: Path, tmp: Path, own: set[str]) -> None:
             os.link(path, tmp / path.name)
         except OSError:
             shutil.copy2(path, tmp / path.name)
-
-
-def _write_file(path: Path, data: bytes) -> None:
-    with open(path, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _replace_folder(tmp: Path, target: Path) -> None:
-    """Move the complete folder ``tmp`` to ``target``, replacing a folder there."""
-    _fsync_dir(tmp)
-    if not target.exists():
-        os.replace(tmp, target)
-    else:
-        old = target.with_name(f".{target.name}.old-{uuid.uuid4().hex[:12]}")
-        os.replace(target, old)
-        try:
-            os.replace(tmp, target)
-        except BaseException:
-            os.replace(old, target)  # put the old checkpoint back
-            raise
-        shutil.rmtree(old, ignore_errors=True)
-    _fsync_dir(target.parent)
 
 
 # Training state: a nested structure; tensors replaced by {"__tensor__": key}, dicts with

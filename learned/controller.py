@@ -52,7 +52,7 @@ class LearnedController(ControllerBase):
         super().__init__(ctx, **options)
         import torch
 
-        from ctrlbox.learned.checkpoint import CheckpointError, load_checkpoint
+        from ctrlbox.learned.checkpoint import CheckpointError, checkpoint_info, load_checkpoint
         from ctrlbox.learned.sampling import Normalization
 
         opts: LearnedOptions = self.options
@@ -88,6 +88,12 @@ class LearnedController(ControllerBase):
                     f"`ctrlbox export --checkpoint {opts.checkpoint} --onnx {path}`"
                 )
             self._onnx = OnnxPolicy(path)
+            if self._onnx.weights_sha256 != checkpoint_info(opts.checkpoint)["weights_sha256"]:
+                raise ControllerError(
+                    f"{path} was exported from other weights than {opts.checkpoint} holds now "
+                    f"(trained further?): export it again with "
+                    f"`ctrlbox export --checkpoint {opts.checkpoint} --onnx {path}`"
+                )
         self.reset(1)
 
     def reset(self, batch_size: int = 1) -> None:

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 import ctrlbox
+from ctrlbox.atomic import replace_folder
 from ctrlbox.learned.episodes import DatasetError, check_episode, trajectory_quality
 from ctrlbox.results import EpisodeResult
 from ctrlbox.tasks import get_task
@@ -167,16 +168,7 @@ def write_dataset(
         if namespace is not None:
             _ensure_namespace(namespace)
         final.parent.mkdir(parents=True, exist_ok=True)
-        if final.exists():  # a folder cannot be renamed onto a full one: swap via a hidden name
-            trash = tmp_root / "replaced"
-            os.replace(final, trash)
-            try:
-                os.replace(built, final)
-            except OSError:
-                os.replace(trash, final)
-                raise
-        else:
-            os.replace(built, final)
+        replace_folder(built, final, trash_dir=tmp_root)  # an old one waits in the hidden root
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
     return final

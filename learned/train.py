@@ -11,7 +11,6 @@ same controller adapter that ``ctrlbox run --controller dt`` uses; the learning 
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -19,6 +18,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from ctrlbox.atomic import write_json
 
 PAPER_BATCH = {"dt": 64, "dlstm": 64, "bc": 128}
 
@@ -193,7 +194,7 @@ def train(
         curve.append(row)
         save_checkpoint(out, model.cpu(), model_cfg, meta_now(), training_state=training_state())
         model.to(device)
-        _write_json_atomic(out / "learning_curve.json", curve)
+        write_json(out / "learning_curve.json", curve, indent=1)
         if on_epoch is not None:
             on_epoch(row)
     return curve
@@ -249,9 +250,3 @@ def evaluate_checkpoint(
         LoopConfig(episodes=episodes, batch_size=episodes, seed=seed),
     )
     return result.returns
-
-
-def _write_json_atomic(path: Path, data: Any) -> None:
-    partial = path.with_name(f".{path.name}.{os.getpid()}.part")
-    partial.write_text(json.dumps(data, indent=1))
-    os.replace(partial, path)

@@ -197,7 +197,7 @@ def test_a_failed_write_leaves_the_old_checkpoint_intact(saved, tmp_path, monkey
     old_info = checkpoint_info(saved)
     old_model, _, _ = load_checkpoint(saved)
     new_model, new_config = tiny("bc", seed=1)
-    real_write, written = ckpt._write_file, []
+    real_write, written = ckpt.write_synced, []
 
     def write_then_fail(path, data):
         if written:  # the weights went out, the config does not
@@ -206,7 +206,7 @@ def test_a_failed_write_leaves_the_old_checkpoint_intact(saved, tmp_path, monkey
         written.append(path)
         real_write(path, data)
 
-    monkeypatch.setattr(ckpt, "_write_file", write_then_fail)
+    monkeypatch.setattr(ckpt, "write_synced", write_then_fail)
     with pytest.raises(OSError, match="disk full"):
         save_checkpoint(saved, new_model, new_config, meta(step=4000))
     assert checkpoint_info(saved) == old_info

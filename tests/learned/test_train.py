@@ -126,3 +126,26 @@ def test_zero_action_inputs_shows_the_model_zeros_for_its_past_actions(dataset, 
     np.testing.assert_allclose(zeroed.last, act(zeroed, np.zeros_like(seen)), rtol=1e-5, atol=1e-6)
     assert np.abs(zeroed._actions[:, :-1]).max() > 0  # its own past commands were not zero
     assert not np.allclose(normal.last, zeroed.last)  # and the model reads them
+
+
+def test_onnx_runtime_acts_as_torch_and_refuses_an_export_gone_stale(dataset, tmp_path):
+    from ctrlbox.learned.export import export_onnx
+    from ctrlbox.learned.train import train
+
+    out = tmp_path / "dt"
+    train(config(dataset, out, model="dt", epochs=1))
+    export_onnx(out, out / "policy.onnx")
+    ctx = ControlContext(FurutaModel(), 0.004, task="stabilize")
+    by_torch = make_controller("dt", ctx, checkpoint=str(out), target_return=5.0)
+    by_onnx = make_controller("dt", ctx, checkpoint=str(out), target_return=5.0, runtime="onnx")
+    rng = np.random.default_rng(3)
+    for ctrl in (by_torch, by_onnx):
+        ctrl.reset(1)
+    for _ in range(8):  # more steps than K, so the window slides
+        x = np.array([[0.0, np.pi, 0.0, 0.0]]) + rng.normal(0, 0.1, (1, 4))
+        np.testing.assert_allclose(by_onnx(x, np.array([0.003])), by_torch(x, np.array([0.003])),
+                                   rtol=0, atol=1e-5)  # fmt: skip
+    train(config(dataset, out, model="dt", epochs=2), resume=True)  # new weights, same folder
+    assert (out / "policy.onnx").exists()  # kept beside the checkpoint, but now stale
+    with pytest.raises(ControllerError, match=r"other weights.*export it again"):
+        make_controller("dt", ctx, checkpoint=str(out), runtime="onnx")
