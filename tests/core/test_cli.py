@@ -1,22 +1,12 @@
 """The command line, run as a user runs it: in a subprocess."""
 
 import json
-import os
 import subprocess
 import sys
 
 import numpy as np
 import pytest
-
-
-def ctrlbox(*args, timeout=120):
-    return subprocess.run(
-        [sys.executable, "-m", "ctrlbox", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env={**os.environ, "COLUMNS": "200"},
-    )
+from clitools import ctrlbox
 
 
 def test_run_json_is_the_last_line_with_every_key():

@@ -7,12 +7,12 @@ import os
 import select
 import signal
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from clitools import ctrlbox_command
 
 
 class Rig:
@@ -21,7 +21,7 @@ class Rig:
     def __init__(self, tmp_path: Path, *args: str) -> None:
         self.link_path = tmp_path / "rig"
         self.log_path = tmp_path / "commands.csv"
-        cmd = [sys.executable, "-m", "ctrlbox", "emulate", "--link", str(self.link_path)]
+        cmd = ctrlbox_command("emulate", "--link", str(self.link_path))
         cmd += ["--command-log", str(self.log_path), *args]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         ready, _, _ = select.select([self.proc.stdout], [], [], 30.0)
@@ -84,12 +84,3 @@ def emulator(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Rig]:
     rig = Rig(tmp_path, *(marker.args if marker else ()))
     yield rig
     rig.stop()
-
-
-def ctrlbox_command(*args: str) -> list[str]:
-    return [sys.executable, "-m", "ctrlbox", *args]
-
-
-def env_wide() -> dict[str, str]:
-    """The environment with a wide terminal, so rich does not wrap messages."""
-    return {**os.environ, "COLUMNS": "200"}

@@ -12,12 +12,12 @@ import os
 import select
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from clitools import ctrlbox_command
 from conftest import Rig
 
 from ctrlbox import FurutaModel
@@ -294,7 +294,7 @@ def test_bad_options_exit_2(tmp_path):
         "--disconnect-after": ["--disconnect-after", "0"],
         "not a symlink": ["--link", str(regular)],
     }
-    base = [sys.executable, "-m", "ctrlbox", "emulate"]
+    base = ctrlbox_command("emulate")
     pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.PIPE, "text": True}
     procs = {key: subprocess.Popen(base + args, **pipes) for key, args in cases.items()}
     for key, proc in procs.items():

@@ -8,7 +8,7 @@ import subprocess
 import time
 
 import pytest
-from conftest import ctrlbox_command, env_wide
+from clitools import ctrlbox_command, env_wide
 
 SIM_TOLERANCE = 0.05  # return difference hw vs sim --sensor-model (same controller, same task)
 

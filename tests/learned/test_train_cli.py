@@ -3,21 +3,10 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
+
+from clitools import ctrlbox
 
 TINY_BC = ["--model-option", "hidden=16", "--model-option", "n_layer=1", "--model-option", "K=4"]
-
-
-def ctrlbox(*args, timeout=180):
-    return subprocess.run(
-        [sys.executable, "-m", "ctrlbox", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env={**os.environ, "COLUMNS": "200", "OMP_NUM_THREADS": "1"},
-    )
 
 
 def test_train_then_eval_then_export_through_the_command_line(dataset, tmp_path):
