@@ -3,17 +3,23 @@
 from __future__ import annotations
 
 import json
-import signal
 import sys
 import time
-from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, NoReturn
+from typing import Annotated
 
 import typer
 from rich.console import Console
 
-from ctrlbox.cli_output import err_console, print_summary, progress_bar
+from ctrlbox.cli_output import (
+    TaskName,
+    err_console,
+    exit_on_sigterm,
+    fail,
+    parse_kv,
+    print_summary,
+    progress_bar,
+)
 
 app = typer.Typer(
     name="ctrlbox",
@@ -22,27 +28,6 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-
-
-class TaskName(StrEnum):
-    swingup = "swingup"
-    stabilize = "stabilize"
-
-
-def fail(message: str, code: int = 2) -> NoReturn:
-    """Print an error (what went wrong and what to do) and exit with ``code``."""
-    err_console.print(f"[bold red]error:[/] {message}")
-    raise typer.Exit(code)
-
-
-def parse_kv(items: list[str] | None, flag: str) -> dict[str, str]:
-    out: dict[str, str] = {}
-    for item in items or []:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            fail(f"{flag} expects KEY=VALUE, got {item!r} (e.g. {flag} Q=10,1,0.1,0.1)")
-        out[key.strip()] = value.strip()
-    return out
 
 
 @app.command()
@@ -240,7 +225,7 @@ def run(
     config = LoopConfig(
         episodes=episodes, batch_size=batch_size, seed=seed, realtime=realtime, horizon=horizon
     )
-    terminated_by = _exit_on_sigterm()
+    terminated_by = exit_on_sigterm()
     try:
         with progress_bar("episodes", episodes) as set_done:
             result = run_loop(
@@ -311,18 +296,6 @@ def evaluate(
         record=record,
         json_out=json_out,
     )
-
-
-def _exit_on_sigterm() -> list[int]:
-    """Turn SIGTERM into the Ctrl-C path (zero command, summary); the list records the signal."""
-    got: list[int] = []
-
-    def handler(signum: int, frame: object) -> None:
-        got.append(signum)
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, handler)
-    return got
 
 
 @app.command()

@@ -1,13 +1,51 @@
-"""What the command line prints: the episode progress bar and the run summary table."""
+"""What the command line shares and prints: errors, KEY=VALUE options, the progress bar, the
+run summary table. Plugin commands (``ctrlbox.hw``, ``ctrlbox.learned``) use these too."""
 
 from __future__ import annotations
 
+import signal
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from enum import StrEnum
+from typing import NoReturn
 
+import typer
 from rich.console import Console
 
 err_console = Console(stderr=True)
+
+
+class TaskName(StrEnum):
+    swingup = "swingup"
+    stabilize = "stabilize"
+
+
+def fail(message: str, code: int = 2) -> NoReturn:
+    """Print an error (what went wrong and what to do) and exit with ``code``."""
+    err_console.print(f"[bold red]error:[/] {message}")
+    raise typer.Exit(code)
+
+
+def parse_kv(items: list[str] | None, flag: str) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            fail(f"{flag} expects KEY=VALUE, got {item!r} (e.g. {flag} Q=10,1,0.1,0.1)")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def exit_on_sigterm() -> list[int]:
+    """Turn SIGTERM into the Ctrl-C path (zero command, summary); the list records the signal."""
+    got: list[int] = []
+
+    def handler(signum: int, frame: object) -> None:
+        got.append(signum)
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, handler)
+    return got
 
 
 @contextmanager

@@ -72,7 +72,7 @@ def emulate(
     """
     import signal
 
-    from ctrlbox.cli import fail
+    from ctrlbox.cli_output import fail
     from ctrlbox.hw.emulator import Emulator, EmulatorConfig
 
     try:

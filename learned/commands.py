@@ -17,7 +17,7 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 
-from ctrlbox.cli import TaskName, fail
+from ctrlbox.cli_output import TaskName, fail
 
 
 class Quality(StrEnum):
@@ -182,7 +182,7 @@ def collect(
 
 
 def _ppo_config(n_envs: int, options: list[str] | None) -> Any:
-    from ctrlbox.cli import parse_kv
+    from ctrlbox.cli_output import parse_kv
     from ctrlbox.controllers.base import ControllerError, parse_options
     from ctrlbox.learned.ppo import PPOConfig
 

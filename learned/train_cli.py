@@ -10,7 +10,7 @@ import typer
 
 
 def _fail(message: str, code: int = 2) -> None:
-    from ctrlbox.cli import fail
+    from ctrlbox.cli_output import fail
 
     fail(message, code)
 
@@ -51,8 +51,7 @@ def train(
     """
     from rich.console import Console
 
-    from ctrlbox.cli import parse_kv
-    from ctrlbox.cli_output import progress_bar
+    from ctrlbox.cli_output import parse_kv, progress_bar
     from ctrlbox.learned.train import TrainConfig
     from ctrlbox.learned.train import train as run_training
 
