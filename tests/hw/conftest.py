@@ -14,6 +14,21 @@ from pathlib import Path
 import pytest
 from clitools import ctrlbox_command
 
+from ctrlbox.hw import dialect
+from ctrlbox.hw.link import DEVICE_SYSTEM_ID
+
+MAV = dialect.load()  # the generated MAVLink dialect module
+
+
+def encode(msgs: list, system_id: int = DEVICE_SYSTEM_ID) -> list[bytes]:
+    """The frames of ``msgs`` from one sender (MAVLink seq 0, 1, 2, ...)."""
+    mav = MAV.MAVLink(None, srcSystem=system_id, srcComponent=1)
+    frames = []
+    for msg in msgs:
+        frames.append(bytes(msg.pack(mav)))
+        mav.seq = (mav.seq + 1) % 256
+    return frames
+
 
 class Rig:
     """An emulator subprocess with its symlink and command log under ``tmp_path``."""
