@@ -218,6 +218,7 @@ def datasets(
 
     TQ is the mean episode return over the best one in the dataset. Example: ctrlbox datasets
     """
+    from rich import box
     from rich.table import Table
 
     from ctrlbox.learned.datasets import dataset_root, list_datasets
@@ -232,30 +233,27 @@ def datasets(
             f"no ctrlbox datasets under {dataset_root()}; create one with ctrlbox collect"
         )
         return
-    table = Table(title=f"ctrlbox datasets under {dataset_root()}")
-    for col, justify in [
-        ("id", "left"),
-        ("task", "left"),
-        ("behaviour", "left"),
-        ("quality", "left"),
-        ("episodes", "right"),
-        ("steps", "right"),
-        ("return (mean ± std)", "right"),
-        ("TQ", "right"),
-    ]:
-        table.add_column(col, justify=justify)
+    # The id is what a user types next (ctrlbox train --dataset ID): never cut. The task is part
+    # of it. On a narrow terminal behaviour and quality go on a line under the id.
+    wide = console.width >= 110
+    table = Table(title=f"ctrlbox datasets under {dataset_root()}", box=box.SIMPLE_HEAD)
+    table.add_column("id", no_wrap=True)
+    if wide:
+        table.add_column("behaviour")
+        table.add_column("quality")
+    for col in ("episodes", "steps", "return (mean ± std)" if wide else "return", "TQ"):
+        table.add_column(col, justify="right", no_wrap=True)
+    if not wide:  # the box's separators and the edges take 14 columns there
+        table.box, table.pad_edge, table.header_style = None, False, "bold underline"
     for r in rows:
         if r.error:
-            table.add_row(r.id, f"[red]{r.error}[/]", "", "", "", "", "", "")
-            continue
-        table.add_row(
-            r.id,
-            r.task,
-            r.behavior,
-            r.quality,
-            str(r.episodes),
-            str(r.steps),
-            f"{r.return_mean:.3f} ± {r.return_std:.3f}",
-            f"{r.tq:.3f}",
-        )
+            kind, numbers = [f"[red]{r.error}[/]"], ["", "", "", ""]
+        else:
+            kind = [r.behavior, r.quality]
+            ret = f"{r.return_mean:.3f} ± {r.return_std:.3f}"
+            numbers = [str(r.episodes), str(r.steps), ret, f"{r.tq:.3f}"]
+        if wide:
+            table.add_row(r.id, *[*kind, ""][:2], *numbers)
+        else:
+            table.add_row(f"{r.id}\n[dim]{', '.join(kind)}[/]", *numbers)
     console.print(table)

@@ -224,5 +224,9 @@ def test_commands_collect_and_list(tmp_path):
     assert row["id"] == "ctrlbox/stabilize/lqr-test-v0" and row["tq"] == pytest.approx(
         summary["tq"]
     )
-    res = runner.invoke(app, ["datasets"], env={"COLUMNS": "200"})
-    assert res.exit_code == 0 and "lqr-test" in res.output
+    for columns in ("80", "200"):  # an 80-column terminal shows the whole id and every number
+        res = runner.invoke(app, ["datasets"], env={"COLUMNS": columns})
+        assert res.exit_code == 0, res.output
+        assert "ctrlbox/stabilize/lqr-test-v0" in res.output and "…" not in res.output
+        assert f"{summary['tq']:.3f}" in res.output and "lqr" in res.output
+        assert max(len(line) for line in res.output.splitlines()) <= int(columns)
