@@ -27,8 +27,10 @@ class LearnedOptions:
         best return in its training dataset).
     runtime : ``torch``, or ``onnx`` (ONNX Runtime, from ``ctrlbox export --onnx``; batch 1).
     onnx_path : the exported model for ``runtime=onnx``; default ``<checkpoint>/policy.onnx``.
-    threads : torch intra-op threads for this process (1 gives the steadiest per-step latency
-        on a rig); 0 leaves torch's setting alone.
+    threads : torch intra-op threads for this process; 0 leaves torch's setting alone. The
+        default 1 gives the steadiest per-step latency: with torch's pool of one thread a core, a
+        step waits for the slowest thread, and on a busy machine (2 cores, two trainings) the p99
+        of a DLSTM step was 144 ms against 7 ms on one thread.
     zero_action_inputs : a diagnostic: the model is shown zeros instead of its past actions, which
         measures how much a DT or DLSTM copies its own previous commands (BC reads no actions).
     """
@@ -37,7 +39,7 @@ class LearnedOptions:
     target_return: float = 0.0
     runtime: str = "torch"
     onnx_path: str = ""
-    threads: int = 0
+    threads: int = 1
     zero_action_inputs: bool = False
 
 

@@ -240,7 +240,9 @@ def evaluate_checkpoint(
     spec = get_task(task)
     plant = FurutaModel(backend="auto")
     ctx = ControlContext(model=plant, dt=spec.dt, task=spec.name)
-    controller = make_controller(kind, ctx, checkpoint=str(checkpoint), target_return=target_return)
+    controller = make_controller(  # threads=0: the trainer's thread setting stays
+        kind, ctx, checkpoint=str(checkpoint), target_return=target_return, threads=0
+    )
     if handover is not None:
         controller = HandoverSupervisor(controller, make_controller(handover, ctx))
     result = run(

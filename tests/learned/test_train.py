@@ -149,3 +149,21 @@ def test_onnx_runtime_acts_as_torch_and_refuses_an_export_gone_stale(dataset, tm
     assert (out / "policy.onnx").exists()  # kept beside the checkpoint, but now stale
     with pytest.raises(ControllerError, match=r"other weights.*export it again"):
         make_controller("dt", ctx, checkpoint=str(out), runtime="onnx")
+
+
+def test_a_learned_controller_runs_torch_on_one_thread_unless_told_otherwise(dataset, tmp_path):
+    import torch
+
+    from ctrlbox.learned.train import evaluate_checkpoint, train
+
+    out = tmp_path / "bc"
+    train(config(dataset, out, model="bc", epochs=1))
+    ctx = ControlContext(FurutaModel(), 0.004, task="stabilize")
+    torch.set_num_threads(2)
+    make_controller("bc", ctx, checkpoint=str(out))
+    assert torch.get_num_threads() == 1  # the steadiest per-step latency
+    torch.set_num_threads(2)
+    make_controller("bc", ctx, checkpoint=str(out), threads=0)
+    assert torch.get_num_threads() == 2  # left alone
+    evaluate_checkpoint(out, "stabilize", episodes=1)
+    assert torch.get_num_threads() == 2  # a trainer's evaluation keeps the trainer's setting
