@@ -8,6 +8,7 @@ command before the plant (:class:`NoisyController`). PPO behaviour policies are 
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -28,7 +29,8 @@ class NoisyController:
     """``controller`` with Gaussian noise N(0, ``sigma``²) (V) added to every command.
 
     The noisy command is what the loop records and charges, and what reaches the arm limit and the
-    clamp. A handover's ``mode``, ``mode_names`` and ``switches`` pass through.
+    clamp. A handover's ``mode``, ``mode_names`` and ``switches`` pass through. The commands before
+    the noise (the expert's intended ones) are kept in ``intended``, one list per batch (reset).
     """
 
     def __init__(self, controller: Controller, sigma: float, rng: np.random.Generator) -> None:
@@ -39,6 +41,7 @@ class NoisyController:
         self.rng = rng
         base = getattr(controller, "name", type(controller).__name__)
         self.name = f"{base}~N(0,{self.sigma:g}²)" if self.sigma else base
+        self.intended: list[list[np.ndarray]] = []
 
     def __getattr__(self, name: str) -> Any:
         if name in _PASSED_THROUGH:
@@ -47,9 +50,12 @@ class NoisyController:
 
     def reset(self, batch_size: int = 1) -> None:
         self.controller.reset(batch_size)
+        self.intended.append([])
 
     def __call__(self, x: np.ndarray, reward: np.ndarray | None = None) -> np.ndarray:
         u = np.asarray(self.controller(x, reward), dtype=float).reshape(-1)
+        if self.intended:
+            self.intended[-1].append(u.copy())
         if self.sigma:
             u = u + self.rng.normal(0.0, self.sigma, size=u.shape)
         return u
@@ -76,6 +82,9 @@ def rollout(
     return result.episodes
 
 
+ACTION_LABELS = ("applied", "intended")
+
+
 def collect_classical(
     task: str,
     behavior: str,
@@ -84,12 +93,20 @@ def collect_classical(
     action_noise: float = 0.0,
     batch_size: int = 50,
     show_progress: bool = True,
+    action_labels: str = "applied",
 ) -> list[EpisodeResult]:
     """Episodes of the registered controller (or ``A+B`` handover) ``behavior`` on ``task``.
 
     ``action_noise`` is the standard deviation (V) of Gaussian noise added to each command; its
-    generator is seeded from ``seed`` apart from the start states.
+    generator is seeded from ``seed`` apart from the start states. ``action_labels`` says which
+    command the episodes record as their actions: ``applied`` (the noisy one the plant got) or
+    ``intended`` (the expert's, before the noise: the states the noise leads to, labelled with what
+    the expert would do there, as DART does). Rewards are those of the applied commands either way.
     """
+    if action_labels not in ACTION_LABELS:
+        raise ValueError(
+            f"unknown action labels {action_labels!r}; valid: {', '.join(ACTION_LABELS)}"
+        )
     from ctrlbox.registry import make_controller
 
     spec = get_task(task)
@@ -97,4 +114,13 @@ def collect_classical(
     controller = make_controller(behavior, ctx)
     rng = np.random.default_rng([seed, 1])
     noisy = NoisyController(controller, action_noise, rng)
-    return rollout(noisy, task, episodes, seed, batch_size, show_progress)
+    result = rollout(noisy, task, episodes, seed, batch_size, show_progress)
+    if action_labels == "applied":
+        return result
+    labelled, batches = [], iter(noisy.intended)
+    while len(labelled) < len(result):
+        commands = np.stack(next(batches), axis=1)  # (B, T) of one batch
+        for row in commands:
+            ep = result[len(labelled)]
+            labelled.append(dataclasses.replace(ep, actions=row[: ep.steps].copy()))
+    return labelled

@@ -25,6 +25,11 @@ class Quality(StrEnum):
     replay = "replay"
 
 
+class ActionLabels(StrEnum):
+    applied = "applied"
+    intended = "intended"
+
+
 def _check_behavior(behavior: str) -> None:
     from ctrlbox.registry import available_controllers
 
@@ -62,6 +67,13 @@ def collect(
     action_noise: Annotated[
         float, typer.Option(min=0.0, help="Std of Gaussian noise on the command, V (classical).")
     ] = 0.0,
+    action_labels: Annotated[
+        ActionLabels,
+        typer.Option(
+            help="With --action-noise, the actions recorded: the noisy command the plant got "
+            "(applied) or the expert's before the noise (intended, as in DART)."
+        ),
+    ] = ActionLabels.applied,
     seed: Annotated[int, typer.Option(help="Seed of start states, noise and PPO.")] = 0,
     ppo_timesteps: Annotated[
         int, typer.Option(min=1, help="PPO training budget, environment steps.")
@@ -117,6 +129,8 @@ def collect(
         fail("--ppo-policy needs --behavior ppo")
     if action_noise and ppo:
         fail("--action-noise applies to classical behaviours")
+    if action_labels is ActionLabels.intended and not action_noise:
+        fail("--action-labels intended records the command before the noise: add --action-noise")
     if ppo_option and not ppo:
         fail("--ppo-option needs --behavior ppo")
     ppo_config = _ppo_config(ppo_envs, ppo_option)
@@ -128,9 +142,16 @@ def collect(
     with tempfile.TemporaryDirectory(prefix="ctrlbox-ppo-") as tmp:
         if not ppo:
             extra["action_noise"] = action_noise
+            extra["action_labels"] = action_labels.value
             try:
                 data: list = col.collect_classical(
-                    task.value, behavior, n_episodes, seed, action_noise, batch_size
+                    task.value,
+                    behavior,
+                    n_episodes,
+                    seed,
+                    action_noise,
+                    batch_size,
+                    action_labels=action_labels.value,
                 )
             except ValueError as exc:  # ControllerError: e.g. a learned controller's options
                 fail(f"cannot build behaviour {behavior!r}: {exc}")

@@ -174,6 +174,23 @@ def test_classical_expert_swings_up_and_noise_is_the_added_gaussian():
     assert not np.allclose(acts[:, 0], np.stack([e.actions for e in clean])[:, 0])
 
 
+def test_intended_labels_are_the_expert_commands_on_the_noisy_states():
+    # 5 episodes in batches of 2, 2 and 1: every episode must get its own batch's commands.
+    kw = dict(seed=3, action_noise=0.5, batch_size=2, show_progress=False)
+    applied = col.collect_classical("stabilize", "lqr", 5, **kw)
+    intended = col.collect_classical("stabilize", "lqr", 5, action_labels="intended", **kw)
+    for a, i in zip(applied, intended, strict=True):
+        np.testing.assert_array_equal(a.states, i.states)  # the same noisy run
+        np.testing.assert_array_equal(a.rewards, i.rewards)  # charged for the applied command
+        ctrl = make_controller("lqr", ControlContext(model=FurutaModel(), dt=0.004))
+        ctrl.reset(1)
+        expert = np.array([ctrl(x[None])[0] for x in i.estimates])
+        np.testing.assert_allclose(i.actions, expert, rtol=0, atol=1e-12)
+        assert np.std(a.actions - i.actions) == pytest.approx(0.5, rel=0.1)
+    with pytest.raises(ValueError, match="valid: applied, intended"):
+        col.collect_classical("stabilize", "lqr", 1, action_labels="clean")
+
+
 def test_tiny_ppo_replay_counts_every_transition_and_policy_reloads(tmp_path):
     cfg = ppo.PPOConfig(n_envs=2, n_steps=1536, batch_size=256, n_epochs=1)
     policy, replay = ppo.train_ppo("swingup", 3072, 0, tmp_path / "pol", cfg, show_progress=False)
@@ -216,6 +233,8 @@ def test_commands_collect_and_list(tmp_path):
     assert res.exit_code == 2 and "exists" in res.output
     res = runner.invoke(app, ["collect", "--behavior", "nope", "--name", "x", "--episodes", "1"])
     assert res.exit_code == 2 and "energy+lqr" in res.output and "lqr" in res.output
+    res = runner.invoke(app, [*args, "--name", "z", "--action-labels", "intended"])
+    assert res.exit_code == 2 and "--action-noise" in res.output
     res = runner.invoke(app, ["collect", "--behavior", "lqr", "--quality", "replay", "--name", "y"])
     assert res.exit_code == 2 and "ppo" in res.output
     res = runner.invoke(app, ["datasets", "--json"])
