@@ -33,6 +33,10 @@ collect "$STAB" --task stabilize --behavior lqr --episodes 200 --action-noise 0.
 collect "$SWING" --task swingup --behavior energy+lqr --episodes 200 --action-noise 0.5 \
   --name energy-lqr-noisy
 collect ctrlbox/stabilize/lqr-clean-v0 --task stabilize --behavior lqr --episodes 200 --name lqr-clean
+# The noisy run's very states, labelled with the expert's command before the noise (DART-style):
+# tells the wider state coverage of noisy data from the end of copying apart.
+collect ctrlbox/stabilize/lqr-noisy-intended-v0 --task stabilize --behavior lqr --episodes 200 \
+  --action-noise 0.5 --action-labels intended --name lqr-noisy-intended
 
 if [[ $ONLY == all || $ONLY == ppo ]]; then
   PPO=(--ppo-option gamma=0.999 --ppo-option gae_lambda=0.98 --ppo-option batch_size=256
@@ -51,6 +55,7 @@ if [[ $ONLY == all || $ONLY == grid || $ONLY == swingup ]]; then
   add bc-stab --model bc --dataset $STAB --seed 0
   add dlstm-stab --model dlstm --dataset $STAB --seed 0
   add dlstm-stab-clean --model dlstm --dataset ctrlbox/stabilize/lqr-clean-v0 --seed 0
+  add dlstm-stab-intended --model dlstm --dataset ctrlbox/stabilize/lqr-noisy-intended-v0 --seed 0
   add dlstm-swing --model dlstm --dataset $SWING --seed 0
 fi
 if [[ $ONLY == all || $ONLY == grid ]]; then
@@ -89,6 +94,15 @@ if [[ -d "$OUT/dlstm-swing" ]]; then
       --episodes "$EVAL_EPISODES" "${args[@]}" --json > "$OUT/logs/dlstm-swing-eval-$handover.json"
   done
 fi
+# The copycat diagnostic: the same checkpoints shown zeros instead of their past actions.
+for name in dlstm-stab dlstm-stab-clean dlstm-stab-intended dt-stab-default-s0 dt-stab-clean-default-s0; do
+  if [[ -d "$OUT/$name" ]]; then
+    kind=${name%%-*}
+    "$BIN/ctrlbox" eval --controller "$kind" --checkpoint "$OUT/$name" --task stabilize \
+      --episodes "$EVAL_EPISODES" -o zero_action_inputs=true --json \
+      > "$OUT/logs/$name-eval-zeroed.json"
+  fi
+done
 python3 - "$OUT" <<'PY'
 import glob, json, os, statistics, sys
 out = sys.argv[1]
@@ -107,7 +121,7 @@ for group, rets in groups.items():
     spread = statistics.pstdev(rets) if len(rets) > 1 else float("nan")
     print(f"{group:26s} over {len(rets)} seeds: mean {statistics.mean(rets):.3f}, "
           f"spread (std) {spread:.3f}, min {min(rets):.3f}, max {max(rets):.3f}")
-for f in sorted(glob.glob(f"{out}/logs/dlstm-swing-eval-*.json")):
+for f in sorted(glob.glob(f"{out}/logs/*-eval-*.json")):
     s = json.loads(open(f).read().strip().splitlines()[-1])
     print(f"{os.path.basename(f)[:-5]:26s} {s['return_mean']:.3f} ± {s['return_std']:.3f}")
 PY
