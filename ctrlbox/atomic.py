@@ -20,8 +20,8 @@ from pathlib import Path
 from typing import Any
 
 
-def fsync_dir(path: str | os.PathLike) -> None:
-    """Flush a folder's entries (the names renamed into it) to disk."""
+def fsync_path(path: str | os.PathLike) -> None:
+    """Flush a file's data, or a folder's entries (the names renamed into it), to disk."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -49,7 +49,7 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    fsync_dir(path.parent)
+    fsync_path(path.parent)
     return path
 
 
@@ -64,12 +64,8 @@ def fsync_tree(folder: str | os.PathLike) -> None:
         for name in files:
             path = os.path.join(root, name)
             if not os.path.islink(path):
-                fd = os.open(path, os.O_RDONLY)
-                try:
-                    os.fsync(fd)
-                finally:
-                    os.close(fd)
-        fsync_dir(root)
+                fsync_path(path)
+        fsync_path(root)
 
 
 def replace_folder(
@@ -97,5 +93,5 @@ def replace_folder(
             os.replace(old, target)  # put the old one back
             raise
         shutil.rmtree(old, ignore_errors=True)
-    fsync_dir(target.parent)
+    fsync_path(target.parent)
     return target
