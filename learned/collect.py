@@ -29,11 +29,18 @@ class NoisyController:
     """``controller`` with Gaussian noise N(0, ``sigma``²) (V) added to every command.
 
     The noisy command is what the loop records and charges, and what reaches the arm limit and the
-    clamp. A handover's ``mode``, ``mode_names`` and ``switches`` pass through. The commands before
-    the noise (the expert's intended ones) are kept in ``intended``, one list per batch (reset).
+    clamp. A handover's ``mode``, ``mode_names`` and ``switches`` pass through. With
+    ``keep_intended`` the commands before the noise (the expert's intended ones) are kept in
+    ``intended``: per batch (each reset), one (B,) array a step.
     """
 
-    def __init__(self, controller: Controller, sigma: float, rng: np.random.Generator) -> None:
+    def __init__(
+        self,
+        controller: Controller,
+        sigma: float,
+        rng: np.random.Generator,
+        keep_intended: bool = False,
+    ) -> None:
         if sigma < 0:
             raise ValueError(f"action noise must be >= 0 V, got {sigma}")
         self.controller = controller
@@ -41,6 +48,7 @@ class NoisyController:
         self.rng = rng
         base = getattr(controller, "name", type(controller).__name__)
         self.name = f"{base}~N(0,{self.sigma:g}²)" if self.sigma else base
+        self.keep_intended = keep_intended
         self.intended: list[list[np.ndarray]] = []
 
     def __getattr__(self, name: str) -> Any:
@@ -50,11 +58,12 @@ class NoisyController:
 
     def reset(self, batch_size: int = 1) -> None:
         self.controller.reset(batch_size)
-        self.intended.append([])
+        if self.keep_intended:
+            self.intended.append([])
 
     def __call__(self, x: np.ndarray, reward: np.ndarray | None = None) -> np.ndarray:
         u = np.asarray(self.controller(x, reward), dtype=float).reshape(-1)
-        if self.intended:
+        if self.keep_intended:
             self.intended[-1].append(u.copy())
         if self.sigma:
             u = u + self.rng.normal(0.0, self.sigma, size=u.shape)
@@ -113,14 +122,13 @@ def collect_classical(
     ctx = ControlContext(model=FurutaModel(backend="auto"), dt=spec.dt, task=spec.name)
     controller = make_controller(behavior, ctx)
     rng = np.random.default_rng([seed, 1])
-    noisy = NoisyController(controller, action_noise, rng)
+    noisy = NoisyController(controller, action_noise, rng, keep_intended=action_labels != "applied")
     result = rollout(noisy, task, episodes, seed, batch_size, show_progress)
     if action_labels == "applied":
         return result
-    labelled, batches = [], iter(noisy.intended)
-    while len(labelled) < len(result):
-        commands = np.stack(next(batches), axis=1)  # (B, T) of one batch
-        for row in commands:
-            ep = result[len(labelled)]
-            labelled.append(dataclasses.replace(ep, actions=row[: ep.steps].copy()))
-    return labelled
+    # The loop runs the episodes batch after batch, in order: one (B, T) block of commands each.
+    rows = (row for batch in noisy.intended for row in np.stack(batch, axis=1))
+    return [
+        dataclasses.replace(ep, actions=row[: ep.steps].copy())
+        for ep, row in zip(result, rows, strict=True)
+    ]
