@@ -257,24 +257,26 @@ def datasets(
     # The id is what a user types next (ctrlbox train --dataset ID): never cut. The task is part
     # of it. On a narrow terminal behaviour and quality go on a line under the id.
     wide = console.width >= 110
-    table = Table(title=f"ctrlbox datasets under {dataset_root()}", box=box.SIMPLE_HEAD)
+    title = f"ctrlbox datasets under {dataset_root()}"
+    if wide:
+        table = Table(title=title, box=box.SIMPLE_HEAD)
+    else:  # no box: its separators and edges would take 14 of the 80 columns
+        table = Table(title=title, box=None, pad_edge=False, header_style="bold underline")
     table.add_column("id", no_wrap=True)
     if wide:
         table.add_column("behaviour")
         table.add_column("quality")
     for col in ("episodes", "steps", "return (mean ± std)" if wide else "return", "TQ"):
         table.add_column(col, justify="right", no_wrap=True)
-    if not wide:  # the box's separators and the edges take 14 columns there
-        table.box, table.pad_edge, table.header_style = None, False, "bold underline"
     for r in rows:
         if r.error:
-            kind, numbers = [f"[red]{r.error}[/]"], ["", "", "", ""]
+            labels, numbers = [f"[red]{r.error}[/]", ""], ["", "", "", ""]
         else:
-            kind = [r.behavior, r.quality]
+            labels = [r.behavior, r.quality]
             ret = f"{r.return_mean:.3f} ± {r.return_std:.3f}"
             numbers = [str(r.episodes), str(r.steps), ret, f"{r.tq:.3f}"]
         if wide:
-            table.add_row(r.id, *[*kind, ""][:2], *numbers)
+            table.add_row(r.id, *labels, *numbers)
         else:
-            table.add_row(f"{r.id}\n[dim]{', '.join(kind)}[/]", *numbers)
+            table.add_row(f"{r.id}\n[dim]{', '.join(filter(None, labels))}[/]", *numbers)
     console.print(table)
