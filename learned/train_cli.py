@@ -8,11 +8,7 @@ from typing import Annotated
 
 import typer
 
-
-def _fail(message: str, code: int = 2) -> None:
-    from ctrlbox.cli_output import fail
-
-    fail(message, code)
+from ctrlbox.cli_output import fail
 
 
 def train(
@@ -62,11 +58,11 @@ def train(
         except json.JSONDecodeError:
             options[key] = value
     if model not in ("dt", "dlstm", "bc"):
-        _fail(f"unknown model {model!r}; valid models: dt, dlstm, bc")
+        fail(f"unknown model {model!r}; valid models: dt, dlstm, bc")
     if compat not in ("paper", "release"):
-        _fail(f"unknown compat {compat!r}; valid: paper, release")
+        fail(f"unknown compat {compat!r}; valid: paper, release")
     if out.exists() and not resume and any(out.iterdir()):
-        _fail(f"{out} exists: use --resume to continue it, or another --out")
+        fail(f"{out} exists: use --resume to continue it, or another --out")
     cfg = TrainConfig(
         model=model,
         dataset=dataset,
@@ -105,7 +101,7 @@ def train(
                 cfg, resume=resume, on_step=lambda n, loss: bar(n, loss=loss), on_epoch=on_epoch
             )
     except (ValueError, FileNotFoundError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     console.print(f"checkpoint: {out}; learning curve: {out / 'learning_curve.json'}")
     typer.echo(json.dumps(curve[-1] if curve else {}))
 
@@ -124,5 +120,5 @@ def export(
     try:
         export_onnx(checkpoint, onnx)
     except (CheckpointError, ValueError, FileNotFoundError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
     typer.echo(f"wrote {onnx}")
