@@ -6,12 +6,16 @@ returns it):
 | key | shape, dtype | meaning |
 |---|---|---|
 | observations | (T+1, 6) float32 | ``[cos θ, sin θ, cos α, sin α, θ̇, α̇]`` before each step, after |
-| actions | (T, 1) float32 | the command the environment received (V, before arm limit and clamp) |
+| actions | (T, 1) float32 | the command the environment got (V, before arm limit and clamp) (*) |
 | rewards | (T,) float64 | reward of each step |
 | terminations | (T,) bool | the state left the termination box (last step only) |
 | truncations | (T,) bool | the episode reached the horizon, or was cut off (last step only) |
 | states | (T+1, 4) float64 | true state ``(θ, α, θ̇, α̇)``, stored as Minari info ``x`` |
 | infos | dict of (T+1, ...) | further per-step infos, e.g. ``voltage`` (T+1, 1) |
+
+(*) In a dataset collected with ``--action-labels intended``, the expert's command before the
+noise instead (its metadata records ``action_labels``); ``infos["voltage"]`` is still what the
+plant got.
 
 Infos follow the environment's convention: entry 0 belongs to the reset, entry t+1 to step t (so
 ``infos["voltage"][0]`` is 0). Minari 0.5.4's arrow reader cannot decode 1-D info arrays, so every
