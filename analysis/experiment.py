@@ -57,7 +57,6 @@ GRID_KEYS = {
     "batch_size",
     "note",
 }
-RIG_KEYS = {"row", "cell", "seeds", "args", "initial", "paper", "note"}
 # ``ctrlbox collect`` options a dataset may set (the rest of its flags are fixed by the grid).
 COLLECT_OPTIONS = {
     "action_noise",
@@ -363,42 +362,12 @@ def load_experiment(path: str | Path, known_tasks: list[str] | None = None) -> E
                 )
             where[cell.id] = line
             cells.append(cell)
-    rig: list[dict[str, Any]] = []
-    by_id = {c.id: c for c in cells}
-    for n, entry in enumerate(raw.get("rig", [])):
-        line = _line_of(lines, "[[rig]]", nth=n)
-        for k in entry:
-            if k not in RIG_KEYS:
-                raise err(
-                    _line_of(lines, "[[rig]]", nth=n, key=k),
-                    f"unknown rig key {k!r}; rig keys: {', '.join(sorted(RIG_KEYS))}",
-                )
-        if "row" not in entry or entry.get("cell") not in by_id:
-            raise err(line, f"a rig row needs a row name and the id of a cell, got {entry!r}")
-        if entry.get("initial", "hanging") not in ("hanging", "upright"):
-            raise err(line, "initial must be hanging or upright")
-        cell = by_id[entry["cell"]]
-        seeds = entry.get("seeds", [cell.seed])
-        if (
-            not isinstance(seeds, list)
-            or not seeds
-            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds)
-        ):
-            raise err(line, f"seeds must be a list of seeds (integers >= 0), got {seeds!r}")
-        cells_of = {s: re.sub(r"\.s\d+$", f".s{s}", cell.id) for s in seeds}
-        unknown = [c for c in cells_of.values() if c not in by_id]
-        if unknown:
-            missing = ", ".join(unknown)
-            raise err(line, f"seeds {seeds} name cells the grid does not make: {missing}")
-        rig.append(
-            {
-                **entry,
-                "order": n,
-                "controller": cell.model,
-                "task": cell.task,
-                "seeds": sorted(set(seeds)),
-                "cells": cells_of,
-                "args": [str(a) for a in entry.get("args", [])],
-            }
-        )
+    from ctrlbox.analysis.rig import parse_rig_rows
+
+    rig = parse_rig_rows(
+        raw.get("rig", []),
+        {c.id: c for c in cells},
+        lambda n, key=None: _line_of(lines, "[[rig]]", nth=n, key=key),
+        err,
+    )
     return Experiment(path=path, budgets=budgets, datasets=datasets, cells=cells, rig=rig)

@@ -102,7 +102,7 @@ def rig_cmd(
     from concurrent.futures import ThreadPoolExecutor
 
     from ctrlbox.analysis.grid import finished_cell
-    from ctrlbox.analysis.rig import read_row, run_row, write_row
+    from ctrlbox.analysis.rig import read_row, row_seeds, run_row, write_row
 
     experiment, chosen = load_with_budget(file, budget)
     rows = [r for r in experiment.rig if not only or only in r["row"]]
@@ -111,7 +111,7 @@ def rig_cmd(
     cells = {c.id: c for c in experiment.cells}
     jobs = []
     for row in rows:
-        for s in row["seeds"]:
+        for s in row_seeds(row):
             if cell_seed and s not in cell_seed:
                 continue
             done = read_row(results, row["row"], s)

@@ -216,7 +216,7 @@ def rig_table(inp: Inputs) -> str:
     """The experiment's rig rows, each seed of a row's cell a column entry; missing where no result
     file exists. Real-time quality beside the returns: the loop's deadline misses and the states
     the link lost, summed over the row's episodes."""
-    from ctrlbox.analysis.rig import shown_path
+    from ctrlbox.analysis.rig import row_seeds, shown_path
 
     rows_of = inp.experiment.rig
     if not rows_of:
@@ -225,7 +225,8 @@ def rig_table(inp: Inputs) -> str:
     rows = []
     for row in sorted(rows_of, key=lambda r: r["order"]):
         per_seed, means, misses, lost, episodes, command = [], [], 0, 0, set(), None
-        for s in row["seeds"]:
+        seeds = row_seeds(row)
+        for s in seeds:
             r = found.get((row["row"], s))
             if r is None:
                 per_seed.append(f"s{s}: {MISSING}")
@@ -239,8 +240,8 @@ def rig_table(inp: Inputs) -> str:
         if means:
             mean, lo, hi = mean_ci(means)
             over = f"{mean:.3f}" if len(means) == 1 else f"{mean:.3f} [{lo:.3f}, {hi:.3f}]"
-            if len(means) < len(row["seeds"]):
-                over += f" ({len(means)} of {len(row['seeds'])} seeds)"
+            if len(means) < len(seeds):
+                over += f" ({len(means)} of {len(seeds)} seeds)"
         else:
             over = MISSING
         rows.append(
