@@ -38,6 +38,7 @@ from ctrlbox.controllers.base import (
     ControllerError,
     bounded,
 )
+from ctrlbox.learned.controller_stream import StreamingStep
 from ctrlbox.tasks import get_task
 
 
@@ -93,7 +94,7 @@ class LearnedOptions:
             object.__setattr__(self, "streaming", words[value.lower()])
 
 
-class LearnedController(ControllerBase):
+class LearnedController(StreamingStep, ControllerBase):
     """A trained DT / DLSTM / BC policy (see the module docstring)."""
 
     name: ClassVar[str] = "learned"
@@ -198,19 +199,6 @@ class LearnedController(ControllerBase):
                 raise ControllerError(str(exc)) from exc
         return ref
 
-    def _check_streaming(self, opts: LearnedOptions) -> None:
-        """Refuse ``streaming=true`` where there is no LSTM state to carry, with the reason."""
-        if self.kind != "dlstm":
-            raise ControllerError(
-                f"streaming=true is a Decision LSTM mode (its LSTM state carried from step to "
-                f"step); {self.name} has no recurrent state: use the dlstm controller or drop it"
-            )
-        if getattr(self.config, "compat", "paper") == "release":
-            raise ControllerError(
-                "streaming=true: this checkpoint is the released DLSTM (compat=release), whose "
-                "LSTM recurs across the batch, not over time: it has no state to carry"
-            )
-
     def _check_bf16(self, opts: LearnedOptions) -> None:
         from ctrlbox.learned.train import bf16_supported
 
@@ -234,24 +222,7 @@ class LearnedController(ControllerBase):
         self._obs64 = np.empty((B, S), np.float64)
         self._obs = np.empty((B, S), np.float32)
         if self.streaming:
-            self._stream_state = np.zeros((B, S), np.float32)
-            self._stream_rtg = np.zeros((B, 1), np.float32)
-            self._stream_t = np.zeros(B, np.int64)
-            self._stream_tensors = tuple(
-                torch.from_numpy(a) for a in (self._stream_rtg, self._stream_state, self._stream_t)
-            )
-            self._prev_action = None  # a_{t-1}, fed at step t; None: the episode's first step
-            self._hc = None  # zero state
-            if self.options.runtime == "onnx" and (
-                self._stream_onnx is None or self._stream_onnx.batch != B
-            ):
-                from ctrlbox.learned.export import ExportError
-                from ctrlbox.learned.export_streaming import StreamingOnnx
-
-                try:
-                    self._stream_onnx = StreamingOnnx(self.model, B)
-                except ExportError as exc:
-                    raise ControllerError(str(exc)) from exc
+            self._reset_stream(B, S)
             return
         # Double-written ring buffers (module docstring): the window is [i + 1, i + 1 + K).
         self._ring_states = np.zeros((B, 2 * K, S), dtype=np.float32)
@@ -359,31 +330,6 @@ class LearnedController(ControllerBase):
                 action = self.model.act(*window).float().numpy()
         self._ring_actions[:, both] = action[:, None]
         return action
-
-    def _stream(self, obs: np.ndarray) -> np.ndarray:
-        torch = self._torch
-        self._stream_state[...] = obs
-        self._stream_rtg[:, 0] = self._return_to_go
-        self._stream_t[:] = self._t
-        if self._stream_onnx is not None and self._prev_action is not None:
-            h, c = self._hc  # numpy here, as the previous action
-            action, h, c = self._stream_onnx.run(
-                self._stream_rtg, self._stream_state, self._stream_t, self._prev_action, h, c
-            )
-            self._hc = (h, c)
-            self._prev_action = np.zeros_like(action) if self.options.zero_action_inputs else action
-            return action
-        with self._inference():
-            rtg, state, t = self._stream_tensors
-            action, self._hc = self.model.stream_step(rtg, state, t, self._prev_action, self._hc)
-            prev = action
-            if self.options.zero_action_inputs:
-                prev = torch.zeros_like(action)
-            self._prev_action = prev
-        if self._stream_onnx is not None:  # the first step ran in torch: ONNX Runtime goes on
-            self._hc = tuple(v.numpy() for v in self._hc)
-            self._prev_action = self._prev_action.numpy()
-        return action.float().numpy()
 
 
 class DTController(LearnedController):
