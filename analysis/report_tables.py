@@ -181,12 +181,14 @@ def dataset_table(inp: Inputs) -> str:
 
 
 def precision_table(inp: Inputs) -> str:
-    """The cells trained in both fp32 and bf16: returns, final loss, training CPU time."""
+    """The cells trained in both fp32 and bf16: returns, final loss, training CPU time; how many
+    were trained in bf16 only (their returns are in the tables above)."""
     rows = []
+    only_bf16 = 0
     for cell_id, b in inp.bf16.items():
         a = inp.fp32.get(cell_id)
         if a is None:
-            rows.append([f"`{cell_id}`", MISSING, f"{b['mean']:.4f} ± {b['std']:.4f}", "", ""])
+            only_bf16 += 1
             continue
         rows.append(
             [
@@ -199,9 +201,14 @@ def precision_table(inp: Inputs) -> str:
             ]
         )
     if not rows:
+        if only_bf16:
+            return f"_No cell has been trained in both precisions; {only_bf16} in bf16 only._"
         return "_No cell has been trained in bf16 yet (`ctrlbox grid run ... --precision bf16`)._"
     header = ["cell", "fp32 return", "bf16 return", "final loss fp32 / bf16", "CPU fp32 / bf16"]
-    return _md_table(header, rows)
+    table = _md_table(header, rows)
+    if only_bf16:
+        table += f"\n\n{only_bf16} further cells were trained in bf16 only (tables above, marked)."
+    return table
 
 
 def _rig_seed(result: dict) -> int:

@@ -239,6 +239,9 @@ def test_a_cell_trained_only_in_bf16_is_shown_marked_and_one_in_both_in_the_defa
     assert "| `clean.bc.paper.s0` | 5.9800 ± 0.0100 | 5.9700 ± 0.0100 |" in text
     n_bf16 = 1 + (DEFAULT_PRECISION == "bf16")
     assert f"{17 - n_bf16} cells in fp32, {n_bf16} in bf16" in text
+    # a cell trained in bf16 only is counted under the precision table, not listed in it
+    assert "| `clean.dlstm.paper.s2` |" not in text
+    assert "1 further cells were trained in bf16 only" in text
 
 
 def test_the_conclusion_says_where_the_target_return_moves_the_return(tmp_path):
