@@ -11,7 +11,9 @@ from ctrlbox.analysis.results_table import (
     MODEL_NAMES,
     TASK_NAMES,
     Group,
+    action_noise,
     group_cells,
+    paper_number,
     paper_value,
 )
 
@@ -46,6 +48,106 @@ def _seeds_at_zero(groups: dict, key0: str) -> list[str]:
             f"{max(dl_means):.3f}: whether DLSTM holds on these data is a matter of the seed."
         )
     return out
+
+
+def _cap_statements(inp: Inputs, sigmas, paper, release, key0: str) -> list[str]:
+    """How much the released DT's ±1 V cap moves its return, against the paper's DT gap."""
+    beyond = inp.datasets.get(key0, {}).get("fraction_beyond_1V")
+    if beyond is None:
+        return []
+    text = (
+        f"The ±1 V cap of the released DT: the noise-free expert commands beyond ±1 V in "
+        f"{100 * beyond:.1f} % of its steps"
+    )
+    points = [
+        (s, release["dt"][i], float(np.mean(paper["dt"][i])))
+        for i, s in enumerate(sigmas)
+        if release["dt"][i] is not None and paper["dt"][i]
+    ]
+    if points:
+        text += "; DT with the cap against without: " + ", ".join(
+            f"σ = {s:g}: {r:.3f} vs {p:.3f}" for s, r, p in points
+        )
+    zero = [(r, p) for s, r, p in points if s == 0.0]
+    if zero:
+        capped, free = zero[0]
+        p_dt = paper_number(inp.paper, "expert", "stabilize", "dt")
+        p_dlstm = paper_number(inp.paper, "expert", "stabilize", "dlstm")
+        if p_dt is not None and p_dlstm is not None and p_dlstm > p_dt:
+            gap = p_dlstm - p_dt
+            text += (
+                f". At σ = 0 the cap moves DT's return by {capped - free:+.3f}, "
+                f"{abs(capped - free) / gap:.0%} of the paper's DLSTM-DT gap "
+                f"({p_dlstm:.2f} - {p_dt:.2f} = {gap:.2f})"
+            )
+        if free < FAILS:
+            text += (
+                f". Without the cap DT falls as well ({free:.3f}; rule: under {FAILS}): the cap "
+                "alone does not explain DT's failure"
+            )
+        elif capped < FAILS:
+            text += f". Without the cap DT holds ({free:.3f}): the cap explains its failure"
+    return [text + "."]
+
+
+def _timestep_statements(inp: Inputs) -> tuple[list[str], list[str]]:
+    """Whether another timestep embedding of DT changes whether it holds: statements, open
+    points. Rule: an option decides where DT with it holds (≥ HOLDS) and with N(0, 1) falls
+    (< FAILS), or the other way round."""
+    options = _groups(inp, "timestep")
+    if not options:
+        return [], []
+    datasets = list(dict.fromkeys(key[0] for key in options))
+    base = group_cells(
+        [
+            c
+            for c in inp.experiment.cells
+            if c.dataset in datasets and c.model == "dt" and not c.model_options
+        ],
+        inp.results,
+    )
+    out, missing = [], []
+    for dataset in datasets:
+        b = base.get((dataset, "dt", (), "paper"))
+        present = [
+            (dict(o).get("timestep_init"), g)
+            for (d, m, o, c), g in options.items()
+            if d == dataset and c == "paper" and g.means
+        ]
+        absent = [
+            str(dict(o).get("timestep_init"))
+            for (d, m, o, c), g in options.items()
+            if d == dataset and c == "paper" and len(g.means) < len(g.cells)
+        ]
+        if absent:
+            missing.append(f"`{dataset}`: timestep {', '.join(absent)}")
+        if b is None or not b.means or not present:
+            continue
+        b_mean = float(np.mean(b.means))
+        sigma = action_noise(inp.experiment, dataset)
+        parts = [f"N(0, 1) {b_mean:.3f} over {len(b.means)} seed(s)"] + [
+            f"{init} {float(np.mean(g.means)):.3f} over {len(g.means)}" for init, g in present
+        ]
+        deciding = [
+            str(init)
+            for init, g in present
+            if (float(np.mean(g.means)) >= HOLDS and b_mean < FAILS)
+            or (float(np.mean(g.means)) < FAILS and b_mean >= HOLDS)
+        ]
+        verdict = (
+            f"the timestep embedding decides whether DT holds here ({', '.join(deciding)})"
+            if deciding
+            else "no option of the embedding changes whether DT holds"
+        )
+        out.append(
+            f"DT's timestep embedding at σ = {sigma:g} V: " + ", ".join(parts) + f": {verdict}."
+        )
+    open_points = (
+        ["The timestep-embedding cells are incomplete (" + "; ".join(missing) + ")."]
+        if missing
+        else []
+    )
+    return out, open_points
 
 
 def conclusion(inp: Inputs) -> list[str]:
@@ -131,24 +233,7 @@ def conclusion(inp: Inputs) -> list[str]:
             + ": DT needs a wider spread of states than DLSTM to hold, so on these data the "
             "architecture matters too, in the direction of the paper."
         )
-    # the ±1 V cap: DT release against DT correct where the correct DT holds
-    stats0 = inp.datasets.get(key0, {})
-    beyond = stats0.get("fraction_beyond_1V")
-    rel_points = [
-        (s, release["dt"][i], np.mean(paper["dt"][i]))
-        for i, s in enumerate(sigmas)
-        if release["dt"][i] is not None and paper["dt"][i]
-    ]
-    if beyond is not None:
-        text = (
-            f"The ±1 V cap of the released DT: the noise-free expert commands beyond ±1 V in "
-            f"{100 * beyond:.1f} % of its steps"
-        )
-        if rel_points:
-            text += "; DT with the cap against without: " + ", ".join(
-                f"σ = {s:g}: {r:.3f} vs {p:.3f}" for s, r, p in rel_points
-            )
-        out.append(text + ".")
+    out += _cap_statements(inp, sigmas, paper, release, key0)
     # fits and falls, or has not fitted
     loss_dt = [
         r["learning_curve"][-1]["loss"]
@@ -195,6 +280,9 @@ def conclusion(inp: Inputs) -> list[str]:
         )
     else:
         open_points.append("The intended-label contrast is incomplete.")
+    timestep, timestep_open = _timestep_statements(inp)
+    out += timestep
+    open_points += timestep_open
     out += rtg_statements(inp)
     missing = [c.id for c in exp.cells if c.id not in inp.results]
     if missing:

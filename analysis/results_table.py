@@ -146,5 +146,14 @@ def paper_value(values: dict[str, Any], table: str, task: str, model: str) -> st
     return "—"
 
 
+def paper_number(values: dict[str, Any], table: str, task: str, model: str) -> float | None:
+    """The paper's mean for (table, environment, model) as a number; None if it reports none."""
+    env = PAPER_ENV.get(task, task)
+    for entry in values.get(table, []):
+        if entry.get("env") == env and entry.get("model") == model:
+            return float(entry["mean"])
+    return None
+
+
 def action_noise(experiment: Experiment, dataset_key: str) -> float:
     return float(experiment.datasets[dataset_key].options.get("action_noise", 0.0))

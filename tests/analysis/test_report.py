@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import textwrap
 from pathlib import Path
 
 import pytest
@@ -104,11 +103,22 @@ def write_result(
     path.write_text(json.dumps(result))
 
 
-def make_report(tmp_path, keep=lambda cell_id: True, bf16=()):
+PAPER = """\
+[[expert]]
+env = "furuta-stabilize"
+model = "dt"
+mean = 0.46
+"""
+
+
+def make_report(
+    tmp_path, keep=lambda cell_id: True, bf16=(), extra="", extra_means=(), paper_values=PAPER
+):
+    """``extra``: more experiment text; ``extra_means``: (cell id, mean) of its cells, fp32."""
     from ctrlbox.analysis.report import build_report, read_inputs
 
     exp_path = tmp_path / "exp.toml"
-    exp_path.write_text(EXPERIMENT)
+    exp_path.write_text(EXPERIMENT + extra)
     exp = load_experiment(exp_path)
     results = tmp_path / "results"
     for cell_id, (mean, loss) in MEANS.items():
@@ -116,6 +126,8 @@ def make_report(tmp_path, keep=lambda cell_id: True, bf16=()):
             write_result(results, exp, cell_id, mean, loss)
     for cell_id, mean in bf16:  # (cell id, mean) trained in bf16
         write_result(results, exp, cell_id, mean, 0.25, "bf16")
+    for cell_id, mean in extra_means:
+        write_result(results, exp, cell_id, mean, 6e-4)
     (results / "datasets").mkdir(parents=True)
     for key, cells, beyond in (("clean", 402, 0.004), ("noisy", 574, 0.07)):
         (results / "datasets" / f"{key}.json").write_text(
@@ -133,14 +145,7 @@ def make_report(tmp_path, keep=lambda cell_id: True, bf16=()):
             )
         )
     paper = tmp_path / "paper.toml"
-    paper.write_text(
-        textwrap.dedent("""\
-        [[expert]]
-        env = "furuta-stabilize"
-        model = "dt"
-        mean = 0.46
-        """)
-    )
+    paper.write_text(paper_values)
     path = build_report(read_inputs(exp, results, "cpu", paper), tmp_path / "report")
     return path.read_text(), tmp_path / "report"
 
@@ -330,3 +335,51 @@ def test_data_where_dlstm_holds_and_dt_falls_are_named(tmp_path):
 def test_no_split_is_claimed_where_both_hold(report):
     text, _ = report
     assert "DLSTM holds and DT falls" not in text.split("## Conclusion", 1)[1]
+
+
+TIMESTEP_AND_RELEASE = """
+[[grid]]
+table = "expert"
+dataset = "clean"
+models = ["dt"]
+compat = ["release"]
+
+[[grid]]
+table = "timestep"
+dataset = "clean"
+models = ["dt"]
+model_options = { timestep_init = 0.02 }
+seeds = [0, 1]
+
+[[grid]]
+table = "timestep"
+dataset = "clean"
+models = ["dt"]
+model_options = { timestep_init = "none" }
+"""
+
+
+@pytest.mark.parametrize(("small_init", "decides"), [(5.9, True), (1.2, False)])
+def test_the_conclusion_weighs_the_cap_and_the_timestep_embedding(tmp_path, small_init, decides):
+    paper = PAPER + '\n[[expert]]\nenv = "furuta-stabilize"\nmodel = "dlstm"\nmean = 5.93\n'
+    means = [
+        ("clean.dt.release.s0", 0.5),
+        ("clean.dt-timestep_init=0.02.paper.s0", small_init),  # s1 left out
+        ("clean.dt-timestep_init=none.paper.s0", 1.0),
+    ]
+    text, _ = make_report(
+        tmp_path, extra=TIMESTEP_AND_RELEASE, extra_means=means, paper_values=paper
+    )
+    conclusion = text.split("## Conclusion", 1)[1]
+    # DT over seeds (0.9, 1.1, 0.7) = 0.9 without the cap, 0.5 with it; the paper's gap 5.47
+    assert "σ = 0: 0.500 vs 0.900" in conclusion
+    assert "the cap moves DT's return by -0.400, 7% of the paper's DLSTM-DT gap" in conclusion
+    assert "Without the cap DT falls as well (0.900" in conclusion
+    assert "the cap alone does not explain DT's failure" in conclusion
+    line = (
+        f"DT's timestep embedding at σ = 0 V: N(0, 1) 0.900 over 3 seed(s), 0.02 {small_init:.3f}"
+    )
+    assert line + " over 1, none 1.000 over 1: " in conclusion
+    assert ("the timestep embedding decides whether DT holds here (0.02)" in conclusion) is decides
+    assert ("no option of the embedding changes whether DT holds" in conclusion) is not decides
+    assert "The timestep-embedding cells are incomplete (`clean`: timestep 0.02)." in conclusion
