@@ -263,7 +263,7 @@ def status_cmd(
     # The cell id is what a user types next (--only ID): never cut. The tables are sections.
     console = Console()
     wide = console.width >= 92  # else the CPU column goes: 80 columns hold the rest
-    table.add_column("cell", no_wrap=True)
+    table.add_column("cell", overflow="fold")
     for col in ("state", "return", "CPU")[: 3 if wide else 2]:
         table.add_column(col, justify="left" if col == "state" else "right", no_wrap=True)
     colour = {"done": "green", "running": "cyan", "partial": "yellow", "missing": "dim"}
@@ -282,9 +282,9 @@ def status_cmd(
         if state == "done":
             res = s["result"]
             ret = f"{res['mean']:.3f}±{res['std']:.3f}"
-        if s["precision"] != precision:
-            ret += f" {s['precision']}"
             cpu = f"{res['train_cpu_seconds'] / 60:.0f} min"
+        if s["precision"] != precision:  # done or running in the other precision
+            ret += f" {s['precision']}"
         table.add_row(f"  {c.id}", label, ret, *([cpu] if wide else []))
     console.print(table)
     counts = {k: sum(s["state"] == k for _, s in states) for k in colour}

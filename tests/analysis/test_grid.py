@@ -219,6 +219,16 @@ def test_a_grid_runs_writes_results_and_skips_them_next_time(minari, tmp_path):
     )
     rows = json.loads(status.stdout.splitlines()[-1])
     assert [r["state"] for r in rows] == ["done", "done"]
+    # as a table: each cell's id whole, its return and its training CPU time
+    shown = ctrlbox(
+        "grid", "status", str(exp), "--budget", "quick", "--results", str(tmp_path / "results")
+    )
+    assert shown.returncode == 0, shown.stderr
+    for r in rows:
+        (line,) = [x for x in shown.stdout.splitlines() if r["id"] in x]
+        assert f"{r['mean']:.3f}±{r['std']:.3f}" in line
+        assert f"{r['cpu_s'] / 60:.0f} min" in line
+    assert "2 done, 0 running, 0 partial, 0 missing of 2 cells" in shown.stdout
 
 
 def test_local_and_ray_engines_write_the_same_results(minari, tmp_path):
