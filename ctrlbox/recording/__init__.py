@@ -35,6 +35,7 @@ Rerun is imported inside the functions, so ``import ctrlbox`` does not pay for i
 here is rerun-sdk 0.41's; a viewer reads only recordings of its own minor version.
 """
 
+from ctrlbox.recording.layout import blueprint, phase_rate_scale
 from ctrlbox.recording.reader import (
     ReplayError,
     check_recording,
@@ -48,8 +49,6 @@ from ctrlbox.recording.writer import (
     STATE_NAMES,
     Recorder,
     RecordingError,
-    blueprint,
-    phase_rate_scale,
     viewer_executable,
     wrap_upright,
 )

@@ -1,4 +1,5 @@
-"""Writing Rerun recordings: the Recorder and the blueprint (entity tree: ctrlbox.recording)."""
+"""Writing Rerun recordings: the Recorder (entity tree: ctrlbox.recording; the viewer layout:
+ctrlbox.recording.layout)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ctrlbox.model.params import FurutaParams
+from ctrlbox.recording.layout import blueprint, phase_rate_scale
 
 if TYPE_CHECKING:
     from ctrlbox.results import EpisodeResult, RunResult
@@ -27,12 +29,6 @@ VIEWER_PORT = 9876
 def wrap_upright(alpha: np.ndarray) -> np.ndarray:
     """``alpha − π`` wrapped to (−π, π]: 0 is upright, ±π is hanging."""
     return -((2 * np.pi - np.asarray(alpha, dtype=float)) % (2 * np.pi) - np.pi)
-
-
-def phase_rate_scale(params: FurutaParams) -> float:
-    """ω0 = sqrt(c4/c3), rad/s: the phase portraits plot rate / ω0 against the angle."""
-    _, _, _, c3, c4 = params.coefficients
-    return float(np.sqrt(c4 / c3))
 
 
 def _split_at_wraps(x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
@@ -75,68 +71,6 @@ def _index_columns(steps: Any, nanos: Any, episode: int) -> list[Any]:
         rr.TimeColumn("time", duration=np.asarray(nanos, dtype=np.int64).astype("timedelta64[ns]")),
         rr.TimeColumn("episode", sequence=np.full(len(steps), episode, dtype=np.int64)),
     ]
-
-
-def blueprint(params: FurutaParams | None = None) -> Any:
-    """The viewer layout of a recording (a ``rerun.blueprint.Blueprint``).
-
-    Time series (state, input, reward, handover mode) on the left; the two phase portraits, the
-    3D rig (camera placed from the arm and pendulum lengths of ``params``) and the run summary
-    on the right. The time panel plays the ``step`` timeline at 250 steps/s (real time at the
-    default control rate).
-    """
-    import rerun.blueprint as rrb
-
-    p = params or FurutaParams()
-    reach = p.Lr + p.Lp
-    series = rrb.Vertical(
-        rrb.TimeSeriesView(name="State", origin="/state"),
-        rrb.TimeSeriesView(name="Input (V)", origin="/input"),
-        rrb.Horizontal(
-            rrb.TimeSeriesView(name="Reward", origin="/reward"),
-            rrb.TimeSeriesView(name="Handover mode", origin="/handover", contents="/handover/mode"),
-        ),
-        row_shares=[2, 1, 1],
-    )
-    w0 = f"{phase_rate_scale(p):.1f}"
-    phase = rrb.Horizontal(
-        rrb.Spatial2DView(
-            name=f"Phase: α − π vs (dα/dt)/ω0, ω0 = {w0} rad/s",
-            origin="/phase/alpha",
-            visual_bounds=rrb.VisualBounds2D(x_range=(-np.pi, np.pi), y_range=(-3.2, 3.2)),
-        ),
-        rrb.Spatial2DView(
-            name=f"Phase: θ vs (dθ/dt)/ω0, ω0 = {w0} rad/s",
-            origin="/phase/theta",
-            visual_bounds=rrb.VisualBounds2D(x_range=(-2.0, 2.0), y_range=(-1.5, 1.5)),
-        ),
-    )
-    rig = rrb.Spatial3DView(
-        name="Rig",
-        origin="/rig",
-        eye_controls=rrb.EyeControls3D(
-            position=(1.3 * reach, -1.6 * reach, 0.9 * reach),
-            look_target=(0.0, 0.0, -0.25 * reach),
-            eye_up=(0.0, 0.0, 1.0),
-        ),
-    )
-    side = rrb.Vertical(
-        phase,
-        rig,
-        rrb.Tabs(
-            rrb.TextDocumentView(name="Summary", origin="/summary"),
-            rrb.TextLogView(name="Switches", origin="/handover/switch"),
-            rrb.TimeSeriesView(name="Estimate", origin="/estimate"),
-            rrb.TimeSeriesView(name="Latency (µs)", origin="/timing"),
-        ),
-        row_shares=[2, 2, 1.3],
-    )
-    return rrb.Blueprint(
-        rrb.Horizontal(series, side, column_shares=[1, 1]),
-        rrb.BlueprintPanel(state="collapsed"),
-        rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(timeline="step", fps=250.0),  # real time at the default control rate
-    )
 
 
 class RecordingError(OSError):
