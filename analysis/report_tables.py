@@ -5,6 +5,8 @@ Each table prints *missing* for a cell without a result file; nothing is estimat
 
 from __future__ import annotations
 
+import numpy as np
+
 from ctrlbox.analysis.report_inputs import Inputs
 from ctrlbox.analysis.results_table import (
     MISSING,
@@ -232,6 +234,7 @@ def rig_table(inp: Inputs) -> str:
     rows = []
     for row in sorted(rows_of, key=lambda r: r["order"]):
         per_seed, means, misses, lost, episodes, command = [], [], 0, 0, set(), None
+        loads = []
         seeds = row_seeds(row)
         for s in seeds:
             r = found.get((row["row"], s))
@@ -243,6 +246,8 @@ def rig_table(inp: Inputs) -> str:
             misses += sum(r.get("deadline_misses", []))
             lost += sum(r.get("missed_states", []))
             episodes.add(r.get("episodes", len(r.get("returns", []))))
+            load = r.get("load_average")
+            loads.append(f"s{s}: {np.mean(load):.1f}" if load else f"s{s}: —")
             command = command or r.get("command")
         if means:
             mean, lo, hi = mean_ci(means)
@@ -259,11 +264,12 @@ def rig_table(inp: Inputs) -> str:
                 over,
                 ", ".join(str(e) for e in sorted(episodes)) or "—",
                 f"{misses} / {lost}" if means else "—",
+                "; ".join(loads) or "—",
                 f"`{command or 'ctrlbox grid rig ' + shown_path(inp.experiment.path)}`",
             ]
         )
     header = ["row", "paper", "per seed (mean ± std)", "over seeds [95 % CI]", "episodes a seed"]
-    header += ["deadline misses / lost states", "command"]
+    header += ["deadline misses / lost states", "host load (1-min average)", "command"]
     return _md_table(header, rows)
 
 

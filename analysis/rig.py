@@ -141,7 +141,7 @@ def run_row(
     cell_seed = row_seeds(row)[0] if cell_seed is None else cell_seed
     rng = np.random.default_rng([seed, 7])
     initial = row.get("initial", "hanging")
-    returns, misses, lost, steps = [], [], [], []
+    returns, misses, lost, steps, loads = [], [], [], [], []
     run_args = ["run", "-c", row["controller"], "--checkpoint", str(checkpoint)]
     run_args += ["--task", row["task"], "--target", "hw", *row.get("args", [])]
     run_args += ["--target-option", "tlog=none", "--json"]
@@ -150,6 +150,7 @@ def run_row(
         for i in range(episodes):
             # a rig is never exactly at rest where it was left: N(0, 0.01) rad on the pendulum
             offset = float(rng.normal(0.0, 0.01))
+            loads.append(os.getloadavg()[0])  # what else the machine ran: a real-time run's context
             emulator = _start_emulator(link, initial, offset)
             try:
                 out = subprocess.run(
@@ -194,6 +195,7 @@ def run_row(
         "steps": steps,
         "deadline_misses": misses,
         "missed_states": lost,
+        "load_average": loads,  # the host's 1-minute load average at each episode's start
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
 

@@ -346,6 +346,8 @@ def test_a_rig_row_runs_a_cell_checkpoint_through_the_emulator(minari, tmp_path)
     assert min(result["returns"]) > 0.5, result["returns"]
     assert "--takeover-after 2" in result["command"] and "/tmp" not in result["command"]
     assert result["seed"] == 0 and row.name == "bc-stabilization-after-2-s.s0.json"
+    # the host's load at each episode's start: > 0 while this test's own emulator starts
+    assert len(result["load_average"]) == 2 and all(x > 0 for x in result["load_average"])
     # a row and seed with as many episodes is not run again (and its file is left as it was)
     again = rig(2)
     assert again.returncode == 0, again.stderr

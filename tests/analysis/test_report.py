@@ -302,6 +302,7 @@ def test_the_rig_table_holds_each_seed_an_interval_over_seeds_and_what_is_missin
     (rig / "dlstm-on-the-rig.s1.json").write_text(json.dumps({
         **common, "cell": "noisy.dlstm.paper.s1", "seed": 1, "returns": [5.4, 5.6], "mean": 5.5,
         "std": 0.1, "deadline_misses": [0, 0], "missed_states": [0, 0], "command": "ctrlbox run y",
+        "load_average": [2.5, 3.1],
     }))  # fmt: skip
     table = rig_table(read_inputs(exp, tmp_path / "results", "cpu"))
     row = row_of(table, "DLSTM on the rig")
@@ -310,6 +311,7 @@ def test_the_rig_table_holds_each_seed_an_interval_over_seeds_and_what_is_missin
     half = 12.7062 * math.sqrt(0.08) / math.sqrt(2)
     assert f"5.300 [{5.3 - half:.3f}, {5.3 + half:.3f}] (2 of 3 seeds)" in row
     assert "| 3 / 3 |" in row  # deadline misses / lost states, summed over the seeds present
+    assert "| s0: —; s1: 2.8 |" in row  # the host's load, where the result recorded it
     assert "`ctrlbox run x`" in row
 
 
