@@ -185,6 +185,13 @@ def build_report(inp: Inputs, out: Path) -> Path:
         "",
         "## The rig (emulated Furuta pendulum over the serial protocol, in real time)",
         "",
+        "Each row runs its cell's checkpoint with `ctrlbox run --target hw` against `ctrlbox "
+        "emulate` over a pseudo-terminal: MAVLink 2 at 250 Hz in wall-clock time, a fresh "
+        "emulator an episode, the pendulum at rest with an offset drawn from N(0, 0.01) rad "
+        "(the same draws for every seed, so seeds are paired). Real-time quality is beside the "
+        "returns: deadlines the loop missed, states the link lost, and the host's load while "
+        "the row ran.",
+        "",
         rig_table(inp),
         "",
         "## Why DT fails on Furuta stabilization, measured",
