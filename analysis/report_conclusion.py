@@ -150,6 +150,56 @@ def _timestep_statements(inp: Inputs) -> tuple[list[str], list[str]]:
     return out, open_points
 
 
+def _answer(inp, sigmas, paper, by_sigma, split, cap_ruled_out, fitted) -> list[str]:
+    """The paper's question answered from the statements' rules, where they allow it: is the
+    transformer crucial? No, where DT never holds on data DLSTM falls on and DLSTM holds on some
+    data DT falls on; then what is ruled out as DT's cause and what its failure goes with."""
+    means = {m: [float(np.mean(v)) if v else None for v in paper[m]] for m in ("dt", "dlstm")}
+    dt_beats = [
+        s
+        for s, d, lstm in zip(sigmas, means["dt"], means["dlstm"], strict=True)
+        if d is not None and lstm is not None and d >= HOLDS and lstm < FAILS
+    ]
+    if not split or dt_beats:
+        return []
+    text = (
+        "**Answer, by these numbers:** the transformer is not crucial for Furuta stabilization "
+        "from offline data, and here it is the weaker sequence model: at no σ does DT hold where "
+        "DLSTM falls, and at σ = " + ", ".join(f"{s:g}" for s, *_ in split) + " V DLSTM holds "
+        "where DT falls."
+    )
+    ruled = (["the ±1 V cap"] if cap_ruled_out else []) + (
+        ["a failure to fit the data"] if fitted else []
+    )
+    if ruled:
+        text += " Ruled out as DT's cause: " + " and ".join(ruled) + "."
+    holds = {
+        m: next((i for i, v in enumerate(means[m]) if v is not None and v >= HOLDS), None)
+        for m in ("dt", "dlstm")
+    }
+    stats = [inp.datasets.get(by_sigma[s], {}) for s in sigmas]
+    cells = [st.get("occupied_cells") for st in stats]
+    change = [st.get("step_change_ratio") for st in stats]
+    i, j = holds["dt"], holds["dlstm"]
+    if i is not None and j is not None and None not in cells and None not in change:
+        text += (
+            f" What changes along the sweep: the states' coverage grows slowly ({cells[0]} "
+            f"occupied cells at σ = 0, {cells[j]} at {sigmas[j]:g} V, {cells[-1]} at "
+            f"{sigmas[-1]:g} V), the command's step-to-step change fast ({change[0]:.2f}, "
+            f"{change[j]:.2f}, {change[-1]:.2f} of its RMS). DLSTM holds from σ = {sigmas[j]:g} V, "
+            f"DT from {sigmas[i]:g} V."
+        )
+        if j < i and cells[j] < 1.1 * cells[0]:
+            text += (
+                f" Where DLSTM starts to hold the coverage has grown by "
+                f"{cells[j] / cells[0] - 1:.0%} and the command's predictability has gone: "
+                "DLSTM's failure on the noise-free data goes with a predictable command, not "
+                "only with narrow states. Which of the two DT lacks, the sweep alone cannot "
+                "separate: the intended-label cells (wide states, predictable labels) can."
+            )
+    return [text]
+
+
 def conclusion(inp: Inputs) -> list[str]:
     """Statements the numbers support, each with the rule that made it; and what is open."""
     exp = inp.experiment
@@ -243,8 +293,10 @@ def conclusion(inp: Inputs) -> list[str]:
         r["learning_curve"][-1]["loss"]
         for r in groups.get((key0, "dlstm", (), "paper"), Group((), [])).results.values()
     ]
+    fitted = None
     if loss_dt and loss_lstm and m0["dt"] is not None and m0["dt"] < FAILS:
         ratio = np.mean(loss_dt) / np.mean(loss_lstm)
+        fitted = bool(ratio < 3)
         verdict = (
             "DT fits its data about as well as DLSTM and still falls: a failure in closed loop, "
             "not of fitting"
@@ -284,6 +336,8 @@ def conclusion(inp: Inputs) -> list[str]:
     out += timestep
     open_points += timestep_open
     out += rtg_statements(inp)
+    cap_ruled_out = release["dt"][0] is not None and m0["dt"] is not None and m0["dt"] < FAILS
+    out += _answer(inp, sigmas, paper, by_sigma, split, cap_ruled_out, fitted)
     missing = [c.id for c in exp.cells if c.id not in inp.results]
     if missing:
         open_points.append(

@@ -129,7 +129,7 @@ def make_report(
     for cell_id, mean in extra_means:
         write_result(results, exp, cell_id, mean, 6e-4)
     (results / "datasets").mkdir(parents=True)
-    for key, cells, beyond in (("clean", 402, 0.004), ("noisy", 574, 0.07)):
+    for key, cells, beyond in (("clean", 402, 0.004), ("noisy", 574, 0.07), ("mid", 410, 0.01)):
         (results / "datasets" / f"{key}.json").write_text(
             json.dumps(
                 {
@@ -138,7 +138,7 @@ def make_report(
                     "return_std": 0.005,
                     "state_std": [0.05, 0.01, 0.27, 0.17],
                     "occupied_cells": cells,
-                    "step_change_ratio": 0.02 if key == "clean" else 1.12,
+                    "step_change_ratio": {"clean": 0.02, "noisy": 1.12, "mid": 0.45}[key],
                     "fraction_beyond_1V": beyond,
                     "phase": [{"alpha": [3.0, 3.1, 3.14], "alpha_dot": [0.1, 0.0, -0.1]}],
                 }
@@ -332,11 +332,18 @@ def test_data_where_dlstm_holds_and_dt_falls_are_named(tmp_path):
         conclusion
     )
     assert "DLSTM 5.975 over 2)" in conclusion and "architecture matters too" in conclusion
+    # the answer: DT never holds where DLSTM falls; fitting (loss ratio 2) is ruled out, the cap
+    # is not (no release cell), and with DT holding nowhere no σ is named for it
+    answer = row_of(conclusion, "**Answer, by these numbers:**")
+    assert "at σ = 0.5 V DLSTM holds where DT falls" in answer
+    assert "Ruled out as DT's cause: a failure to fit the data." in answer
+    assert "cap" not in answer and "DT from" not in answer
 
 
 def test_no_split_is_claimed_where_both_hold(report):
     text, _ = report
     assert "DLSTM holds and DT falls" not in text.split("## Conclusion", 1)[1]
+    assert "**Answer" not in text  # no σ where one holds and the other falls: nothing to answer
 
 
 TIMESTEP_AND_RELEASE = """
@@ -385,3 +392,29 @@ def test_the_conclusion_weighs_the_cap_and_the_timestep_embedding(tmp_path, smal
     assert ("the timestep embedding decides whether DT holds here (0.02)" in conclusion) is decides
     assert ("no option of the embedding changes whether DT holds" in conclusion) is not decides
     assert "The timestep-embedding cells are incomplete (`clean`: timestep 0.02)." in conclusion
+
+
+MID = """
+[datasets.mid]
+id = "ctrlbox/stabilize/mid-v0"
+task = "stabilize"
+behavior = "lqr"
+options = { action_noise = 0.05 }
+
+[[grid]]
+table = "noise"
+dataset = "mid"
+models = ["dt", "dlstm"]
+"""
+
+
+def test_the_answer_names_what_changes_where_dlstm_starts_to_hold(tmp_path):
+    # σ 0.05: DLSTM holds, DT falls; σ 0.5: both hold; σ 0: both fall
+    means = [("mid.dt.paper.s0", 1.0), ("mid.dlstm.paper.s0", 5.98)]
+    text, _ = make_report(tmp_path, extra=MID, extra_means=means)
+    answer = row_of(text.split("## Conclusion", 1)[1], "**Answer, by these numbers:**")
+    assert "at σ = 0.05 V DLSTM holds where DT falls" in answer
+    assert "(402 occupied cells at σ = 0, 410 at 0.05 V, 574 at 0.5 V)" in answer
+    assert "step-to-step change fast (0.02, 0.45, 1.12 of its RMS)" in answer
+    assert "DLSTM holds from σ = 0.05 V, DT from 0.5 V." in answer
+    assert "the coverage has grown by 2% and the command's predictability has gone" in answer
