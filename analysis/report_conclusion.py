@@ -280,7 +280,7 @@ def conclusion(inp: Inputs) -> list[str]:
                 f"σ = {s:g} V (DT {d:.3f} over {len(ds)} seed(s), DLSTM {lstm:.3f} over {len(ls)})"
                 for s, d, lstm, ds, ls in split
             )
-            + ": DT needs a wider spread of states than DLSTM to hold, so on these data the "
+            + ": DT needs much noisier data than DLSTM to hold, so on these data the "
             "architecture matters too, in the direction of the paper."
         )
     out += _cap_statements(inp, sigmas, paper, release, key0)
