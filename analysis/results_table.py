@@ -134,25 +134,30 @@ def load_paper_values(path: Path) -> dict[str, Any]:
         return {}
 
 
+def _paper_entry(values: dict[str, Any], table: str, task: str, model: str) -> dict | None:
+    """The paper's entry for (table, environment, model); None if it reports none."""
+    env = PAPER_ENV.get(task, task)
+    return next(
+        (e for e in values.get(table, []) if e.get("env") == env and e.get("model") == model),
+        None,
+    )
+
+
 def paper_value(values: dict[str, Any], table: str, task: str, model: str) -> str:
     """The paper's number for (table, environment, model), as it reports it; "—" if none."""
-    env = PAPER_ENV.get(task, task)
-    for entry in values.get(table, []):
-        if entry.get("env") == env and entry.get("model") == model:
-            text = f"{entry['mean']:.2f}"
-            if "std" in entry:
-                text += f" ± {entry['std']:.2f}"
-            return text + (" (?)" if entry.get("uncertain") else "")
-    return "—"
+    entry = _paper_entry(values, table, task, model)
+    if entry is None:
+        return "—"
+    text = f"{entry['mean']:.2f}"
+    if "std" in entry:
+        text += f" ± {entry['std']:.2f}"
+    return text + (" (?)" if entry.get("uncertain") else "")
 
 
 def paper_number(values: dict[str, Any], table: str, task: str, model: str) -> float | None:
     """The paper's mean for (table, environment, model) as a number; None if it reports none."""
-    env = PAPER_ENV.get(task, task)
-    for entry in values.get(table, []):
-        if entry.get("env") == env and entry.get("model") == model:
-            return float(entry["mean"])
-    return None
+    entry = _paper_entry(values, table, task, model)
+    return None if entry is None else float(entry["mean"])
 
 
 def action_noise(experiment: Experiment, dataset_key: str) -> float:
