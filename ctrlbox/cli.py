@@ -386,6 +386,42 @@ def _registered_commands() -> set[str]:
 
 
 def main() -> None:
-    """Entry point of the ``ctrlbox`` console script."""
+    """Entry point of the ``ctrlbox`` console script.
+
+    Click's usage errors (an unknown option, a number out of range, a missing argument) are
+    printed in the project's one-line form, ``error: WHAT; see 'ctrlbox CMD --help'``, instead
+    of click's three-line usage block; the exit status stays click's 2.
+    """
+    try:  # typer >= 0.2x carries its own click
+        from typer._click import exceptions as click
+    except ImportError:  # pragma: no cover - an older typer on click itself
+        from click import exceptions as click
+
     add_plugin_commands(sys.argv[1:])
-    app()
+    try:
+        status = app(standalone_mode=False)
+    except click.NoArgsIsHelpError as exc:  # `ctrlbox grid`: the group's help, as click does
+        exc.show()
+        sys.exit(exc.exit_code)
+    except click.UsageError as exc:
+        ctx = exc.ctx
+        where = ctx.command_path if ctx is not None else "ctrlbox"
+        message = " ".join(exc.format_message().split()).rstrip(".")
+        if message.startswith("No such command") and hasattr(ctx and ctx.command, "list_commands"):
+            names = list(ctx.command.list_commands(ctx))
+            if ctx.parent is None:  # the top level: plugin commands are loaded only when named
+                from importlib.metadata import entry_points
+
+                names += [
+                    ep.name for ep in entry_points(group=COMMAND_GROUP) if ep.name not in names
+                ]
+            message += f" (valid commands: {', '.join(names)})"
+        print(f"error: {message}; see '{where} --help'", file=sys.stderr)
+        sys.exit(exc.exit_code)
+    except click.ClickException as exc:
+        print(f"error: {' '.join(exc.format_message().split())}", file=sys.stderr)
+        sys.exit(exc.exit_code)
+    except click.Abort:  # Ctrl-C at a prompt
+        print("error: interrupted", file=sys.stderr)
+        sys.exit(130)
+    sys.exit(status if isinstance(status, int) else 0)

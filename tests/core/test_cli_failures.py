@@ -11,6 +11,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+import viewer_deps
 from clitools import ctrlbox, ctrlbox_command
 
 
@@ -190,13 +191,10 @@ def test_replay_save_copies_a_readable_recording(recording, tmp_path):
     assert p.returncode == 2 and "--save needs a .rrd path" in one_line_error(p)
 
 
-def _vulkan_icd() -> bool:
-    return any(Path(d).glob("*.json") for d in ("/usr/share/vulkan/icd.d", "/etc/vulkan/icd.d"))
-
-
 def test_replay_screenshot_renders_the_laid_out_recording_headless(recording, tmp_path):
-    if not _vulkan_icd():
-        pytest.skip("no Vulkan driver: apt-get install mesa-vulkan-drivers libvulkan1")
+    found, why = viewer_deps.vulkan()
+    if not found:
+        pytest.skip(f"{why}: {viewer_deps.HINT}")
     import numpy as np
     from PIL import Image
 
@@ -213,3 +211,27 @@ def test_replay_screenshot_renders_the_laid_out_recording_headless(recording, tm
     assert image.shape[0] >= 400 and image.shape[1] >= 700
     # A laid-out recording is no blank frame: many distinct colours (plots, the 3D rig, text).
     assert len(np.unique(image.reshape(-1, 3), axis=0)) > 200
+
+
+@pytest.mark.parametrize(
+    ("args", "says"),
+    [
+        (("run", "--bogus"), "No such option: --bogus"),
+        (("run", "--episodes", "x"), "Invalid value for '--episodes'"),
+        (("grid", "run", "experiments/paper.toml", "--workers", "0"), "'--workers'"),
+        (("grid", "run"), "Missing argument 'file'"),
+        (("nosuch",), "valid commands: run, eval"),
+    ],
+)
+def test_option_errors_are_one_line_not_a_usage_block(args, says):
+    p = ctrlbox(*args)
+    assert p.returncode == 2, p.stderr
+    line = one_line_error(p)
+    assert says in line and "--help'" in line
+    assert "Usage:" not in p.stderr and "Try '" not in p.stderr
+
+
+def test_an_unknown_top_level_command_lists_the_plugin_commands_too():
+    line = one_line_error(ctrlbox("nosuch"))
+    for name in ("grid", "train", "emulate", "report"):
+        assert name in line

@@ -12,7 +12,6 @@ import json
 import os
 import re
 import select
-import shutil
 import signal
 import subprocess
 import time
@@ -20,9 +19,10 @@ import urllib.request
 
 import numpy as np
 import pytest
+import viewer_deps
 from clitools import ctrlbox, ctrlbox_command
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHROMIUM = viewer_deps.chromium_binary()
 
 
 def _url(proc: subprocess.Popen, timeout: float = 60) -> str:
@@ -106,8 +106,10 @@ def shows_a_recording(image: np.ndarray | None) -> bool:
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(CHROMIUM is None, reason="no Chromium (Debian: apt-get install chromium)")
 def test_the_web_viewer_shows_the_recording_in_chromium(tmp_path):
+    started, why = viewer_deps.chromium()
+    if not started:
+        pytest.skip(f"{why}: {viewer_deps.HINT}")
     pytest.importorskip("websockets", reason="the DevTools client needs websockets")
     from PIL import Image
 
