@@ -105,7 +105,6 @@ def shows_a_recording(image: np.ndarray | None) -> bool:
     return (spread > 80).mean() > 0.002 and colours > 500
 
 
-@pytest.mark.slow
 def test_the_web_viewer_shows_the_recording_in_chromium(tmp_path):
     started, why = viewer_deps.chromium()
     if not started:
