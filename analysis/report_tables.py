@@ -16,6 +16,7 @@ from ctrlbox.analysis.results_table import (
     action_noise,
     group_cells,
     mean_ci,
+    paper_dataset,
     paper_value,
 )
 
@@ -37,7 +38,7 @@ def paper_table(inp: Inputs, table: str) -> str:
     if not groups:
         return "_No cells of this table in the experiment file._"
     seeds = sorted({s for g in groups.values() for s in g.seeds})
-    header = ["environment", "data", "data's return", "model", "compat", "paper"]
+    header = ["environment", "data", "data's return", "paper's data", "model", "compat", "paper"]
     header += [f"seed {s}" for s in seeds] + ["over seeds: mean [95 % CI]", "CPU min/cell"]
     rows = []
     for (dataset, model, options, compat), g in groups.items():
@@ -46,7 +47,9 @@ def paper_table(inp: Inputs, table: str) -> str:
         paper = paper_value(inp.paper, table, spec.task, model) if compat == "paper" else ""
         stats = inp.datasets.get(dataset)
         data_return = f"{stats['return_mean']:.3f}" if stats else MISSING
-        row = [TASK_NAMES.get(spec.task, spec.task), f"`{dataset}`", data_return, label, compat]
+        paper_data = paper_value(inp.paper, table, spec.task, "data") if compat == "paper" else ""
+        row = [TASK_NAMES.get(spec.task, spec.task), f"`{dataset}`", data_return, paper_data]
+        row += [label, compat]
         row.append(paper)
         row += [g.per_seed(s) if s in g.seeds else "" for s in seeds]
         row += [g.over_seeds(), g.cpu_minutes()]
@@ -151,8 +154,11 @@ def dataset_table(inp: Inputs) -> str:
     rows = []
     for key, spec in inp.experiment.datasets.items():
         s = inp.datasets.get(key)
+        paper = paper_dataset(inp.paper, spec.task, spec.quality, spec.options)
+        paper_cells = [str(paper["trajectories"]), f"{paper['tq']:.2f}"] if paper else ["—", "—"]
         if s is None:
-            rows.append([f"`{key}`", spec.id, spec.behavior, MISSING, "", "", "", "", ""])
+            rows.append([f"`{key}`", spec.id, spec.behavior, MISSING, "", "", *paper_cells])
+            rows[-1] += ["", "", "", ""]
             continue
         std = ", ".join(f"{v:.3f}" for v in s["state_std"])
         rows.append(
@@ -162,6 +168,8 @@ def dataset_table(inp: Inputs) -> str:
                 f"{spec.behavior} {spec.quality}",
                 str(s["episodes"]),
                 f"{s['return_mean']:.3f} ± {s['return_std']:.3f}",
+                _tq(s),
+                *paper_cells,
                 std,
                 str(s.get("occupied_cells", "—")),
                 f"{s['step_change_ratio']:.2f}",
@@ -174,12 +182,24 @@ def dataset_table(inp: Inputs) -> str:
         "behaviour",
         "episodes",
         "return",
+        "TQ",
+        "paper's trajectories",
+        "paper's TQ",
         "state std (θ, α, θ̇, α̇)",
         "occupied cells",
         "step change / RMS",
         "share of \\|u\\| > 1 V",
     ]
     return _md_table(header, rows)
+
+
+def _tq(stats: dict) -> str:
+    """TQ as the paper defines it, the mean trajectory return over the dataset's best; only
+    where the best return is positive (Pendulum's are negative: the ratio means nothing there)."""
+    best = stats.get("return_max")
+    if best is None or not best > 0:
+        return "—"
+    return f"{stats['return_mean'] / best:.2f}"
 
 
 def precision_table(inp: Inputs) -> str:

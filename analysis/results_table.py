@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 
 from ctrlbox.analysis.experiment import Cell, Experiment
-from ctrlbox.analysis.grid import read_result, result_path
+from ctrlbox.analysis.grid import result_path
+from ctrlbox.analysis.result_files import DamagedFile, load_result
 
 MISSING = "missing"
 BF16_MARK = " ᵇ"  # after a per-seed number: the cell was trained in bf16
@@ -99,13 +100,25 @@ def mean_ci(values: list[float], level: float = 0.95) -> tuple[float, float, flo
 
 
 def load_results(
-    experiment: Experiment, results: Path, budget_name: str, precision: str = "fp32"
+    experiment: Experiment,
+    results: Path,
+    budget_name: str,
+    precision: str = "fp32",
+    damaged: dict[Path, str] | None = None,
 ) -> dict[str, dict[str, Any]]:
-    """cell id -> result, for the experiment's cells that have a result file."""
+    """cell id -> result, for the experiment's cells that have a result file of its schema; a
+    damaged one (:class:`~ctrlbox.analysis.result_files.DamagedFile`) is left out, and entered
+    in ``damaged`` (path -> what is wrong) where given."""
     budget = experiment.budget(budget_name)
     out = {}
     for cell in experiment.cells:
-        res = read_result(result_path(results, budget, cell, precision))
+        path = result_path(results, budget, cell, precision)
+        try:
+            res = load_result(path)
+        except DamagedFile as exc:
+            if damaged is not None:
+                damaged[exc.path] = exc.reason
+            continue
         if res is not None:
             out[cell.id] = res
     return out
@@ -139,6 +152,20 @@ def _paper_entry(values: dict[str, Any], table: str, task: str, model: str) -> d
     env = PAPER_ENV.get(task, task)
     return next(
         (e for e in values.get(table, []) if e.get("env") == env and e.get("model") == model),
+        None,
+    )
+
+
+def paper_dataset(
+    values: dict[str, Any], task: str, quality: str, options: dict[str, Any]
+) -> dict | None:
+    """The paper's dataset row (trajectories, TQ) that a dataset of ours stands for: same
+    environment and kind (expert or replay), and no command noise or label choice of our own."""
+    if options.get("action_noise") or options.get("action_labels", "applied") != "applied":
+        return None
+    env = PAPER_ENV.get(task, task)
+    return next(
+        (d for d in values.get("dataset", []) if d.get("env") == env and d.get("kind") == quality),
         None,
     )
 

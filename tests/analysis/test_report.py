@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -108,6 +109,18 @@ PAPER = """\
 env = "furuta-stabilize"
 model = "dt"
 mean = 0.46
+
+[[expert]]
+env = "furuta-stabilize"
+model = "data"
+mean = 5.95
+std = 0.02
+
+[[dataset]]
+env = "furuta-stabilize"
+kind = "expert"
+trajectories = 500
+tq = 0.99
 """
 
 
@@ -136,6 +149,7 @@ def make_report(
                     "episodes": 500,
                     "return_mean": 5.98,
                     "return_std": 0.005,
+                    "return_max": 5.99,
                     "state_std": [0.05, 0.01, 0.27, 0.17],
                     "occupied_cells": cells,
                     "step_change_ratio": {"clean": 0.02, "noisy": 1.12, "mid": 0.45}[key],
@@ -166,13 +180,14 @@ def test_the_expert_table_holds_each_seed_the_paper_and_an_interval_over_seeds(r
     row = row_of(text, "`clean`", "| DT |")
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[2] == "5.980"  # the data's return, from its statistics
-    assert cells[5] == "0.46"  # the paper's value beside ours
-    assert cells[6:9] == ["0.900 ± 0.010", "1.100 ± 0.010", "0.700 ± 0.010"]
+    assert cells[3] == "5.95 ± 0.02"  # the paper's data return beside it
+    assert cells[6] == "0.46"  # the paper's value beside ours
+    assert cells[7:10] == ["0.900 ± 0.010", "1.100 ± 0.010", "0.700 ± 0.010"]
     # mean 0.9, sample std 0.2, t(0.975, 2) = 4.3027: half width 0.4968
     half = 4.302652729911275 * 0.2 / math.sqrt(3)
-    assert cells[9] == f"0.900 [{0.9 - half:.3f}, {0.9 + half:.3f}]"
-    assert cells[9] == "0.900 [0.403, 1.397]"
-    assert cells[10] == "20"  # CPU minutes a cell (1180 s)
+    assert cells[10] == f"0.900 [{0.9 - half:.3f}, {0.9 + half:.3f}]"
+    assert cells[10] == "0.900 [0.403, 1.397]"
+    assert cells[11] == "20"  # CPU minutes a cell (1180 s)
 
 
 def test_a_cell_without_a_result_file_is_marked_missing(report):
@@ -235,11 +250,11 @@ def test_a_cell_trained_only_in_bf16_is_shown_marked_and_one_in_both_in_the_defa
     pairs = [("clean.dlstm.paper.s2", 2.0), ("clean.bc.paper.s0", 5.97)]
     text, _ = make_report(tmp_path, keep=lambda c: c != "clean.dlstm.paper.s2", bf16=pairs)
     dlstm = [c.strip() for c in row_of(text, "`clean`", "| DLSTM |").strip("|").split("|")]
-    assert dlstm[6:9] == ["2.100 ± 0.010", "2.400 ± 0.010", f"2.000 ± 0.010{BF16_MARK}"]
-    assert dlstm[9].startswith("2.167 [") and dlstm[9].endswith(BF16_MARK)  # 3 of 3 seeds
+    assert dlstm[7:10] == ["2.100 ± 0.010", "2.400 ± 0.010", f"2.000 ± 0.010{BF16_MARK}"]
+    assert dlstm[10].startswith("2.167 [") and dlstm[10].endswith(BF16_MARK)  # 3 of 3 seeds
     bc = [c.strip() for c in row_of(text, "`clean`", "| BC |").strip("|").split("|")]
     shown = "5.980 ± 0.010" if DEFAULT_PRECISION == "fp32" else f"5.970 ± 0.010{BF16_MARK}"
-    assert bc[6] == shown
+    assert bc[7] == shown
     # the cell trained in both precisions is in the bf16 table, fp32 first
     assert "| `clean.bc.paper.s0` | 5.9800 ± 0.0100 | 5.9700 ± 0.0100 |" in text
     n_bf16 = 1 + (DEFAULT_PRECISION == "bf16")
@@ -418,3 +433,20 @@ def test_the_answer_names_what_changes_where_dlstm_starts_to_hold(tmp_path):
     assert "step-to-step change fast (0.02, 0.45, 1.12 of its RMS)" in answer
     assert "DLSTM holds from σ = 0.05 V, DT from 0.5 V." in answer
     assert "the coverage has grown by 2% and the command's predictability has gone" in answer
+
+
+def _cells(row: str) -> list[str]:
+    """A Markdown row's cells; an escaped bar (\\|) is part of its cell."""
+    return [c.strip() for c in re.split(r"(?<!\\)\|", row.strip().strip("|"))]
+
+
+def test_the_dataset_table_sets_the_papers_trajectories_and_tq_beside_ours(report):
+    text, _ = report
+    header = _cells(row_of(text, "| key |", "TQ"))
+    clean = _cells(row_of(text, "| `clean` |", "expert"))
+    row = dict(zip(header, clean, strict=True))
+    assert row["TQ"] == f"{5.98 / 5.99:.2f}"  # mean return over the best, as the paper defines it
+    assert (row["paper's trajectories"], row["paper's TQ"]) == ("500", "0.99")
+    noisy = _cells(row_of(text, "| `noisy` |", "expert"))
+    noisy_row = dict(zip(header, noisy, strict=True))  # our own noise: no paper counterpart
+    assert (noisy_row["paper's trajectories"], noisy_row["paper's TQ"]) == ("—", "—")
