@@ -140,8 +140,7 @@ def loss_curves(
 
 def phase_portraits(rows: dict[str, dict[str, list[dict[str, Any]]]], path: Path) -> Path | None:
     """rows: data label -> panel label (a model, or "expert") -> episodes (alpha, alpha_dot)."""
-    rows = {r: {k: v for k, v in panels.items() if v} for r, panels in rows.items()}
-    rows = {r: panels for r, panels in rows.items() if panels}
+    rows = {r: panels for r, panels in rows.items() if any(panels.values())}
     if not rows:
         return None
     plt = _plt()
@@ -162,15 +161,60 @@ def phase_portraits(rows: dict[str, dict[str, list[dict[str, Any]]]], path: Path
                 continue
             label, episodes = list(panels.items())[c]
             model = label.split()[0].lower()
+            if not episodes:  # a model the row names without a probe: say so, leave no gap
+                ax.text(0.5, 0.5, "no probe yet", ha="center", va="center", transform=ax.transAxes)
             for ep in episodes:
                 alpha = np.angle(np.exp(1j * (np.asarray(ep["alpha"]) - np.pi)))  # about upright
-                ax.plot(alpha, ep["alpha_dot"], lw=0.7, color=COLOURS.get(model, "k"), alpha=0.8)
+                alpha, alpha_dot = break_at_wraps(alpha, np.asarray(ep["alpha_dot"], dtype=float))
+                ax.plot(alpha, alpha_dot, lw=0.7, color=COLOURS.get(model, "k"), alpha=0.8)
             ax.set_title(f"{label}\n{row_label}", fontsize=7)
             ax.grid(alpha=0.3)
             if r == len(rows) - 1:
                 ax.set_xlabel("α − π (rad)")
             if c == 0:
                 ax.set_ylabel("α̇ (rad/s)")
+    return _save(fig, path)
+
+
+def break_at_wraps(angle: np.ndarray, other: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """An angle wrapped to (−π, π] and its partner with NaN put between two samples where the
+    angle jumps by more than π: the line then breaks at the wrap instead of drawing a bar across
+    the panel from +π to −π."""
+    angle = np.asarray(angle, dtype=float)
+    other = np.asarray(other, dtype=float)
+    jumps = np.flatnonzero(np.abs(np.diff(angle)) > np.pi) + 1
+    return np.insert(angle, jumps, np.nan), np.insert(other, jumps, np.nan)
+
+
+def seed_dots(
+    panels: dict[str, dict[str, list[float]]], ceiling: float, title: str, path: Path
+) -> Path | None:
+    """panels: title -> label (a model and its options) -> the seeds' returns. A dot a seed, a
+    bar the mean, so a contrast carried by one seed shows as one."""
+    panels = {t: m for t, m in panels.items() if any(m.values())}
+    if not panels:
+        return None
+    plt = _plt()
+    fig, axes = plt.subplots(
+        1, len(panels), figsize=(3.4 * len(panels) + 0.6, 3.2), squeeze=False, sharey=True
+    )
+    for ax, (panel, series) in zip(axes[0], panels.items(), strict=True):
+        labels = list(series)
+        for x, label in enumerate(labels):
+            values = series[label]
+            colour = COLOURS.get(label.split()[0].rstrip(",").lower(), "k")
+            if values:
+                ax.bar(x, np.mean(values), 0.6, color=colour, alpha=0.25)
+                jitter = np.linspace(-0.12, 0.12, len(values)) if len(values) > 1 else [0.0]
+                ax.plot(x + np.asarray(jitter), values, "o", color=colour, ms=4)
+            else:
+                ax.text(x, 0.2, "missing", ha="center", fontsize=7, rotation=90)
+        ax.axhline(ceiling, color="grey", lw=0.8, ls=":")
+        ax.set_xticks(range(len(labels)), [lb.replace(", ", "\n", 1) for lb in labels], fontsize=7)
+        ax.set_title(panel, fontsize=8)
+        ax.grid(alpha=0.3, axis="y")
+    axes[0][0].set_ylabel("return (30 episodes)")
+    fig.suptitle(title, fontsize=9)
     return _save(fig, path)
 
 
