@@ -129,22 +129,48 @@ def cell_state(
 # ---------------------------------------------------------------------- provenance
 
 
+# Keys of a dataset's metadata.json that say when and how fast it was written, not what it holds:
+# left out of its hash, so the same data collected again hash the same.
+VOLATILE_METADATA = frozenset({"created", "collect_cpu_s", "collect_wall_s"})
+
+
+def _stable_metadata(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _stable_metadata(v) for k, v in value.items() if k not in VOLATILE_METADATA}
+    if isinstance(value, list):
+        return [_stable_metadata(v) for v in value]
+    return value
+
+
 def dataset_sha256(dataset_id: str) -> str:
-    """SHA-256 over a dataset's files (relative names and contents, in sorted order)."""
+    """SHA-256 over a dataset's data: each file's relative name and contents in sorted order, a
+    ``metadata.json`` as canonical JSON without its creation time and collection timings."""
     from ctrlbox.learned.datasets import dataset_path
 
     root = dataset_path(dataset_id) / "data"
     digest = hashlib.sha256()
     for file in sorted(p for p in root.rglob("*") if p.is_file()):
         digest.update(str(file.relative_to(root)).encode() + b"\0")
+        if file.name == "metadata.json":
+            try:
+                meta = _stable_metadata(json.loads(file.read_text()))
+                digest.update(json.dumps(meta, sort_keys=True).encode())
+                continue
+            except (ValueError, UnicodeDecodeError):
+                pass  # not JSON: hashed as bytes, like any other file
         with open(file, "rb") as f:
             for block in iter(lambda: f.read(1 << 20), b""):
                 digest.update(block)
     return digest.hexdigest()
 
 
-def code_version() -> dict[str, str]:
-    """ctrlbox's and torch's versions and the git commit of the checkout (if it is one)."""
+# The committed result folders: `git status` ignores them when it decides if the code is dirty.
+RESULTS_PATHSPEC = (":(exclude)analysis/results", ":(exclude)report")
+
+
+def code_version(root: Path | None = None) -> dict[str, str]:
+    """ctrlbox's and torch's versions, the CPU, and the git commit of the checkout (if it is
+    one; ``+dirty`` when code differs from it, changes to the result folders aside)."""
     from importlib.metadata import PackageNotFoundError, version
 
     def ver(name: str) -> str:
@@ -153,7 +179,7 @@ def code_version() -> dict[str, str]:
         except PackageNotFoundError:
             return "unknown"
 
-    here = Path(__file__).resolve().parent
+    here = root or Path(__file__).resolve().parent.parent  # the checkout's root
     commit = "unknown"
     try:
         commit = (
@@ -162,8 +188,8 @@ def code_version() -> dict[str, str]:
             ).stdout.strip()
             or "unknown"
         )
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
+        dirty = subprocess.run(  # results are data, not code: their changes do not count
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", *RESULTS_PATHSPEC],
             cwd=here,
             capture_output=True,
             text=True,
@@ -178,7 +204,26 @@ def code_version() -> dict[str, str]:
         "torch": ver("torch"),
         "python": platform.python_version(),
         "git_commit": commit,
+        "cpu": cpu_model(),
     }
+
+
+def cpu_model() -> str:
+    """The CPU's model name and whether it has bf16 matrix units (bf16 results depend on them)."""
+    name = platform.processor() or platform.machine()
+    flags: set[str] = set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                name = value.strip()
+            elif key.strip() == "flags":
+                flags = set(value.split())
+                break
+    except OSError:
+        pass
+    units = [f for f in ("avx512_bf16", "amx_bf16") if f in flags]
+    return f"{name} ({', '.join(units) or 'no bf16 units'})"
 
 
 # ---------------------------------------------------------------------- one cell
