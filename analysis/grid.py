@@ -3,13 +3,15 @@
 A cell's result is one JSON file, ``RESULTS/BUDGET/CELL.json``, written atomically when the cell
 is done: a killed grid leaves no half result. Its checkpoint folder, ``RUNS/BUDGET/CELL``, holds
 the training state after every epoch, so a rerun resumes a half-trained cell at its last epoch;
-a cell whose result exists is skipped (``force`` trains it again).
+a cell whose result exists is skipped (``force`` trains it again). A cell is locked while it
+trains (an exclusive ``flock`` on ``RUNS/BUDGET/.CELL.running``, which holds the trainer's pid):
+a second grid on the same folders skips it, naming that pid, and trains the others.
 
 Engines (analysis/grid_engines.py): ``local`` runs the cells on a process pool of ``workers``
 processes (spawned, one torch thread each); ``ray`` makes each cell a Ray task (``num_cpus=1``,
-``num_gpus=1`` on CUDA), on a local Ray (``ray.init(num_cpus=workers)``) or on the cluster at
-``ray_address``. A cell is the same function on both, and on the CPU a seed gives the same
-weights, so the same result.
+``num_gpus=1`` on CUDA), on a local Ray (``ray.init(num_cpus=workers)``, listening on 127.0.0.1
+only) or on the cluster at ``ray_address``. A cell is the same function on both, and on the CPU
+a seed gives the same weights, so the same result.
 """
 
 from __future__ import annotations
@@ -36,7 +38,8 @@ RESULT_FORMAT = "ctrlbox-grid-result"
 
 def running_marker(checkpoint: Path) -> Path:
     """The file beside a cell's checkpoint folder that holds the pid of the process training it
-    (the checkpoint folder itself takes only checkpoint files)."""
+    (the checkpoint folder itself takes only checkpoint files); that process holds an exclusive
+    ``flock`` on it (:func:`lock_cell`), so two grids never train the same cell at once."""
     return checkpoint.with_name(f".{checkpoint.name}.running")
 
 
@@ -53,6 +56,11 @@ class CellJob:
     device: str
     precision: str
     code: dict[str, str]
+    # Train from scratch (``force``): the checkpoint folder goes, once the cell is locked.
+    fresh: bool = False
+    # Result files (one a precision) whose existence means the cell is done: another grid may
+    # have finished it since this job was made; then it is skipped.
+    done_if: tuple[str, ...] = ()
 
 
 # ---------------------------------------------------------------------- paths and state
@@ -73,12 +81,15 @@ def checkpoint_path(runs: Path, budget: Budget, cell: Cell, precision: str = "fp
 
 
 def read_result(path: Path) -> dict[str, Any] | None:
-    """The result at ``path``, or None where there is none (or it is not a result file)."""
+    """The result at ``path``, or None where there is none or it is damaged (not a result file
+    of its schema: :func:`ctrlbox.analysis.result_files.load_result` says what is wrong; the
+    report and ``grid status`` name such files)."""
+    from ctrlbox.analysis.result_files import DamagedFileError, load_result
+
     try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
+        return load_result(path)
+    except DamagedFileError:
         return None
-    return data if data.get("format") == RESULT_FORMAT else None
 
 
 def _pid_alive(pid: int) -> bool:
@@ -109,17 +120,24 @@ def finished_cell(
 def cell_state(
     results: Path, runs: Path, budget: Budget, cell: Cell, precision: str = "fp32"
 ) -> dict[str, Any]:
-    """done / running / partial (epochs saved, nobody training) / missing, with what is known."""
-    result = read_result(result_path(results, budget, cell, precision))
+    """done / damaged (a result file that cannot be used: ``error`` says why) / running /
+    partial (epochs saved, nobody training) / missing, with what is known."""
+    from ctrlbox.analysis.result_files import DamagedFileError, load_result, read_bytes, read_json
+
+    try:
+        result = load_result(result_path(results, budget, cell, precision))
+    except DamagedFileError as exc:
+        return {"state": "damaged", "error": str(exc)}
     if result is not None:
         return {"state": "done", "result": result}
     ckpt = checkpoint_path(runs, budget, cell, precision)
-    epochs = 0
-    with contextlib.suppress(OSError, json.JSONDecodeError):
-        epochs = len(json.loads((ckpt / "learning_curve.json").read_text()))
+    curve = None  # what a half-trained cell has saved (bounded reads: a pipe never blocks)
+    with contextlib.suppress(DamagedFileError):
+        curve = read_json(ckpt / "learning_curve.json")
+    epochs = len(curve) if isinstance(curve, list) else 0
     try:
-        pid = int(running_marker(ckpt).read_text())
-    except (OSError, ValueError):
+        pid = max(0, int(read_bytes(running_marker(ckpt), 64) or b"0"))
+    except (DamagedFileError, ValueError):
         pid = 0
     if pid and _pid_alive(pid):
         return {"state": "running", "epochs": epochs, "pid": pid}
@@ -226,14 +244,127 @@ def cpu_model() -> str:
     return f"{name} ({', '.join(units) or 'no bf16 units'})"
 
 
+# ---------------------------------------------------------------------- locks and folders
+
+
+class CellBusyError(Exception):
+    """Another process holds the cell's lock: it is training the cell now."""
+
+    def __init__(self, marker: Path, pid: int) -> None:
+        holder = f"pid {pid}" if pid else "another process"
+        super().__init__(
+            f"{holder} is training it (it holds the lock {marker}); this grid leaves it to that "
+            "one: run the same command again once it has ended, and it resumes or skips the cell"
+        )
+        self.pid = pid
+
+
+def _pid_in(fd: int) -> int:
+    try:
+        return int(os.pread(fd, 32, 0).decode().strip() or 0)
+    except (OSError, ValueError):
+        return 0
+
+
+def lock_cell(checkpoint: Path) -> int:
+    """Lock the cell of ``checkpoint`` for this process: an exclusive ``flock`` on its running
+    marker, which then holds this pid. Returns the lock's file descriptor; the lock lasts while
+    it is open, and the kernel lets it go when the process ends, however it ends. Raises
+    :class:`CellBusyError`, naming the holder's pid, when another process holds it. Release it with
+    :func:`unlock_cell`."""
+    import fcntl
+
+    marker = running_marker(checkpoint)
+    while True:
+        fd = os.open(marker, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pid = _pid_in(fd)
+            if not pid:  # the holder has the lock but has not written its pid yet
+                time.sleep(0.2)
+                pid = _pid_in(fd)
+            os.close(fd)
+            raise CellBusyError(marker, pid) from None
+        except BaseException:
+            os.close(fd)
+            raise
+        # The holder before may have removed the marker between our open and our flock (and a
+        # third process made a new one): a lock on a file no longer at that name locks nothing.
+        try:
+            current = os.stat(marker).st_ino
+        except FileNotFoundError:
+            current = None
+        if current == os.fstat(fd).st_ino:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, str(os.getpid()).encode(), 0)
+            return fd
+        os.close(fd)
+
+
+def unlock_cell(checkpoint: Path, fd: int) -> None:
+    """Release :func:`lock_cell`'s lock: the marker goes (while still locked), then the lock."""
+    try:
+        running_marker(checkpoint).unlink(missing_ok=True)
+    finally:
+        os.close(fd)
+
+
+def unwritable_folder(jobs: Iterable[CellJob]) -> str | None:
+    """Why the first folder the jobs write to cannot be written (made where missing, then a
+    temporary file made and removed in it: this finds what permissions alone do not, e.g. as
+    root), as an error line naming the folder and what to do; None when all can."""
+    import tempfile
+
+    folders: dict[Path, str] = {}
+    for job in jobs:
+        folders.setdefault(Path(job.result_path).parent, "--results")
+        folders.setdefault(Path(job.checkpoint).parent, "--runs")
+    for folder, flag in folders.items():
+        kind = "results" if flag == "--results" else "checkpoints"
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            with tempfile.NamedTemporaryFile(dir=folder, prefix=".write-test-"):
+                pass
+        except OSError as exc:
+            why = exc.strerror or type(exc).__name__
+            return (
+                f"cannot write the {kind} folder {folder} ({why}); nothing was trained: give "
+                f"{flag} a folder you can write to"
+            )
+    return None
+
+
 # ---------------------------------------------------------------------- one cell
 
 
 def run_cell(job: CellJob, on_epoch: Callable[[dict], None] | None = None) -> dict[str, Any]:
     """Train and evaluate one cell (resuming its checkpoint), write its result file, return it.
 
-    The same function runs in a pool process and in a Ray task.
+    The same function runs in a pool process and in a Ray task. The cell is locked from before
+    its checkpoint folder is touched until its result is written (:func:`lock_cell`). A cell
+    whose lock another process holds, or whose result another grid wrote since the job was
+    made, is left alone: the return is then ``{"skipped": why}``.
     """
+    ckpt = Path(job.checkpoint)
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        lock = lock_cell(ckpt)
+    except CellBusyError as busy:
+        return {"skipped": str(busy)}
+    try:
+        done = next((path for path in job.done_if if read_result(Path(path)) is not None), None)
+        if done is not None:
+            return {"skipped": f"another grid finished it meanwhile: {done}"}
+        if job.fresh and ckpt.exists():
+            shutil.rmtree(ckpt)
+        return _train_cell(job, on_epoch)
+    finally:
+        unlock_cell(ckpt, lock)
+
+
+def _train_cell(job: CellJob, on_epoch: Callable[[dict], None] | None) -> dict[str, Any]:
+    """:func:`run_cell`'s work, the cell locked."""
     import torch
 
     from ctrlbox.learned.train import TrainConfig, train
@@ -244,9 +375,6 @@ def run_cell(job: CellJob, on_epoch: Callable[[dict], None] | None = None) -> di
     resume = (ckpt / "config.json").is_file()
     if ckpt.exists() and not resume:  # a folder without a checkpoint: nothing to keep
         shutil.rmtree(ckpt)
-    ckpt.parent.mkdir(parents=True, exist_ok=True)
-    marker = running_marker(ckpt)
-    marker.write_text(str(os.getpid()))
     cfg = TrainConfig(
         model=cell["model"],
         dataset=job.dataset_id,
@@ -287,12 +415,9 @@ def run_cell(job: CellJob, on_epoch: Callable[[dict], None] | None = None) -> di
         if on_epoch is not None:
             on_epoch(row)
 
-    try:
-        curve = train(
-            cfg, resume=resume, on_step=progress, on_epoch=epoch_done, eval_batch_size=eval_batch
-        )
-    finally:
-        marker.unlink(missing_ok=True)
+    curve = train(
+        cfg, resume=resume, on_step=progress, on_epoch=epoch_done, eval_batch_size=eval_batch
+    )
     last = curve[-1]
     returns = last["returns"]
     import numpy as np
@@ -359,8 +484,9 @@ def make_jobs(
             waiting.setdefault(spec.id, []).append(cell)
             continue
         ckpt = checkpoint_path(runs, budget, cell, precision)
-        if force and ckpt.exists():
-            shutil.rmtree(ckpt)
+        done_if = (
+            () if force else tuple(str(result_path(results, budget, cell, p)) for p in PRECISIONS)
+        )
         jobs.append(
             CellJob(
                 cell=cell.as_dict(),
@@ -372,6 +498,8 @@ def make_jobs(
                 device=device,
                 precision=precision,
                 code=code,
+                fresh=force,  # its checkpoint goes in the worker, once the cell is locked
+                done_if=done_if,
             )
         )
     return jobs, skipped, waiting

@@ -58,12 +58,18 @@ def datasets_cmd(
     """
     from ctrlbox.analysis.dataset_stats import write_dataset_stats
     from ctrlbox.analysis.grid import collect_command, dataset_sha256, datasets_in_order
+    from ctrlbox.analysis.result_files import DamagedFileError, load_dataset_stats
     from ctrlbox.learned.datasets import DatasetError, dataset_info
 
     def measure(spec) -> None:
         sha = dataset_sha256(spec.id)
         stats = results / "datasets" / f"{spec.key}.json"
-        if stats.is_file() and sha in stats.read_text():
+        try:
+            existing = load_dataset_stats(stats)
+        except DamagedFileError as exc:
+            err_console.print(f"[yellow]warning:[/] damaged {exc}; measured again", soft_wrap=True)
+            existing = None
+        if existing is not None and existing.get("sha256") == sha:
             return
         write_dataset_stats(results, spec.key, spec.id, sha)
         err_console.print(f"  statistics: {stats}")
@@ -127,13 +133,21 @@ def run_cmd(
     """Train and evaluate the experiment's cells; each writes RESULTS/BUDGET/CELL.json.
 
     A cell whose result exists is skipped; a killed grid resumes each cell at its last epoch.
+    Two grids on the same folders share the work: a cell that another one trains is skipped.
     Run long grids at low priority: nice -n 19 ctrlbox grid run FILE --workers 2.
     Example: ctrlbox grid run experiments/paper.toml --budget quick --only expert
     """
-    from ctrlbox.analysis.grid import make_jobs
-    from ctrlbox.analysis.grid_engines import run_jobs
+    import os
+
+    from rich.markup import escape
+
+    from ctrlbox.analysis.grid import make_jobs, unwritable_folder
+    from ctrlbox.analysis.grid_engines import EngineError, run_jobs
+    from ctrlbox.cli_output import exit_on_sigterm
     from ctrlbox.learned.train import resolve_device, resolve_precision
 
+    if workers < 1:  # typer's min=1 says so first on the command line
+        fail(f"--workers must be at least 1 (cells run at once), got {workers}")
     if engine not in ("local", "ray"):
         fail(f"unknown engine {engine!r}; valid engines: local, ray")
     if ray_address and engine != "ray":
@@ -159,6 +173,15 @@ def run_cmd(
         )
     if waiting and not jobs and not skipped:
         fail(f"no dataset of the selected cells exists yet: run ctrlbox grid datasets {file}")
+    problem = unwritable_folder(jobs)  # now, not after the first cell has trained
+    if problem:
+        fail(escape(problem))
+    cores = os.cpu_count() or 1
+    if workers > cores and not ray_address and len(jobs) > cores:
+        err_console.print(
+            f"[yellow]note:[/] --workers {workers} is more than the {cores} cores here: the cells "
+            "share them (each trains on one thread)"
+        )
     err_console.print(
         f"{len(cells)} cells at budget {chosen.name} ({chosen.steps} steps each): "
         f"{len(skipped)} done already, {len(jobs)} to run on {engine} with {workers} worker(s)"
@@ -172,11 +195,21 @@ def run_cmd(
             rows.append((job.cell["id"], "failed", error, ""))
             err_console.print(f"[red][{n}/{len(jobs)}] {job.cell['id']} failed:[/] {error}")
             return
+        if "skipped" in result:  # another grid trains it, or finished it meanwhile
+            rows.append((job.cell["id"], "skipped", result["skipped"], ""))
+            err_console.print(
+                f"[yellow][{n}/{len(jobs)}] {job.cell['id']} skipped:[/] "
+                f"{escape(result['skipped'])}",
+                soft_wrap=True,
+                highlight=False,
+            )
+            return
         ret = f"{result['mean']:.3f} ± {result['std']:.3f}"
         cpu = f"{result['train_cpu_seconds']:.0f} s"
         rows.append((job.cell["id"], "done", ret, cpu))
         err_console.print(f"[{n}/{len(jobs)}] {job.cell['id']}: {ret} ({cpu} CPU)")
 
+    terminated_by = exit_on_sigterm()  # SIGTERM and SIGINT: the workers end, then the grid
     try:
         run_jobs(jobs, engine, workers, ray_address, on_done)
     except KeyboardInterrupt:
@@ -184,7 +217,9 @@ def run_cmd(
             f"interrupted: {sum(r[1] == 'done' for r in rows)} cells finished and written; "
             "the others resume at their last epoch when you run the same command again"
         )
-        raise typer.Exit(130) from None
+        raise typer.Exit(143 if terminated_by else 130) from None
+    except EngineError as exc:
+        fail(escape(str(exc)))
     _summary(rows, time.perf_counter() - started)
     if any(r[1] == "failed" for r in rows):
         raise typer.Exit(1)
@@ -214,10 +249,12 @@ def status_cmd(
     runs: RunsOpt = Path("runs/grid"),
     json_out: Annotated[bool, typer.Option("--json", help="Print the table as JSON.")] = False,
 ) -> None:
-    """A table of the experiment's cells: done / running / partial / missing, return, CPU time.
+    """A table of the experiment's cells: done / running / partial / missing / damaged, return,
+    CPU time.
 
     A cell is shown in PRECISION; one not done in it but done (or running) in another
-    precision is shown so, with that precision after its return.
+    precision is shown so, with that precision after its return. A damaged result file (one
+    that cannot be used) is named under the table, with what is wrong with it.
     Example: ctrlbox grid status experiments/paper.toml --budget cpu
     """
     import json
@@ -230,12 +267,18 @@ def status_cmd(
     experiment, chosen = load_with_budget(file, budget)
     cells = experiment.select(only)
 
+    damaged: dict[str, list[str]] = {}  # cell id -> what is wrong with its result files
+
     def state_of(cell) -> dict:
         state = {**cell_state(results, runs, chosen, cell, precision), "precision": precision}
+        if state["state"] == "damaged":
+            damaged.setdefault(cell.id, []).append(state["error"])
         for p in PRECISIONS:
             if p == precision or state["state"] == "done":
                 continue
             other = cell_state(results, runs, chosen, cell, p)
+            if other["state"] == "damaged":
+                damaged.setdefault(cell.id, []).append(other["error"])
             if other["state"] == "done" or (
                 other["state"] == "running" and state["state"] != "running"
             ):
@@ -250,8 +293,10 @@ def status_cmd(
             if s["state"] == "done":
                 res = s["result"]
                 row.update(mean=res["mean"], std=res["std"], cpu_s=res["train_cpu_seconds"])
-            else:
+            elif s["state"] != "damaged":
                 row["epochs"] = s.get("epochs", 0)
+            if c.id in damaged:
+                row["damaged"] = damaged[c.id]
             out.append(row)
         sys.stdout.write(json.dumps(out) + "\n")
         return
@@ -267,6 +312,7 @@ def status_cmd(
     for col in ("state", "return", "CPU")[: 3 if wide else 2]:
         table.add_column(col, justify="left" if col == "state" else "right", no_wrap=True)
     colour = {"done": "green", "running": "cyan", "partial": "yellow", "missing": "dim"}
+    colour["damaged"] = "red"
     current = None
     for c, s in states:
         if c.table != current:
@@ -288,7 +334,18 @@ def status_cmd(
         table.add_row(f"  {c.id}", label, ret, *([cpu] if wide else []))
     console.print(table)
     counts = {k: sum(s["state"] == k for _, s in states) for k in colour}
+    if not counts["damaged"]:
+        del counts["damaged"]  # the line of a grid without damaged files stays as it was
     console.print(", ".join(f"{v} {k}" for k, v in counts.items()) + f" of {len(states)} cells")
+    for cell_id, errors in damaged.items():
+        for error in errors:
+            err_console.print(
+                f"[yellow]warning:[/] damaged result file {error}; restore it (e.g. git checkout "
+                f"-- FILE), or delete it and run the cell again: ctrlbox grid run {file} "
+                f"--budget {chosen.name} --only '{cell_id}'",
+                soft_wrap=True,
+                highlight=False,
+            )
 
 
 grid.command("probe")(probe_cmd)
