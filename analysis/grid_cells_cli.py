@@ -42,6 +42,9 @@ def probe_cmd(
     """
     from ctrlbox.analysis.grid import finished_cell, run_folder
     from ctrlbox.analysis.probes import probe_cell
+    from ctrlbox.analysis.result_files import DamagedFileError, load_probe
+    from ctrlbox.controllers.base import ControllerError
+    from ctrlbox.learned.checkpoint import CheckpointError
 
     experiment, chosen = load_with_budget(file, budget)
     done = skipped = 0
@@ -54,10 +57,25 @@ def probe_cmd(
             continue
         folder = run_folder(chosen, result.get("precision", "fp32"))
         out = results / folder / "probes" / f"{cell.id}.json"
-        if out.is_file() and not force:
-            continue
+        try:
+            if load_probe(out) is not None and not force:
+                continue
+        except DamagedFileError as exc:
+            err_console.print(
+                f"[yellow]warning:[/] damaged {exc}; {cell.id} is probed again (replacing it)",
+                soft_wrap=True,
+                highlight=False,
+            )
         started = time.perf_counter()
-        probe = probe_cell(result, ckpt, out)
+        try:
+            probe = probe_cell(result, ckpt, out)
+        except (CheckpointError, ControllerError) as exc:  # nothing written for this cell
+            kept = f"the {done} cells probed before it are written" if done else "no probe written"
+            fail(
+                f"{cell.id}: {exc}; {kept}: run the cell again (ctrlbox grid run {file} --only "
+                f"'{cell.id}' --force), then probe again",
+                code=1,
+            )
         rtg = ", ".join(f"{p['target_return']:.2f}→{p['mean']:.2f}" for p in probe.get("rtg", []))
         if "streaming" in probe:
             w, st = probe["streaming"]["window"], probe["streaming"]["streaming"]
@@ -102,6 +120,7 @@ def rig_cmd(
     from concurrent.futures import ThreadPoolExecutor
 
     from ctrlbox.analysis.grid import finished_cell
+    from ctrlbox.analysis.result_files import DamagedFileError
     from ctrlbox.analysis.rig import read_row, row_seeds, run_row, write_row
 
     experiment, chosen = load_with_budget(file, budget)
@@ -114,7 +133,16 @@ def rig_cmd(
         for s in row_seeds(row):
             if cell_seed and s not in cell_seed:
                 continue
-            done = read_row(results, row["row"], s)
+            try:
+                done = read_row(results, row["row"], s)
+            except DamagedFileError as exc:
+                err_console.print(
+                    f"[yellow]warning:[/] damaged {exc}; {row['row']}, seed {s} runs again and "
+                    "replaces it",
+                    soft_wrap=True,
+                    highlight=False,
+                )
+                done = None
             if done and done.get("episodes", 0) >= episodes and not force:
                 err_console.print(f"done already: {row['row']}, seed {s} ({done['episodes']} ep.)")
                 continue
@@ -179,7 +207,8 @@ def ship_cmd(
     Example: ctrlbox grid ship experiments/pretrained.toml   (after its grid run; make pretrained)
     """
     from ctrlbox.analysis.grid import finished_cell
-    from ctrlbox.learned.pretrained import PRETRAINED_DIR, ship
+    from ctrlbox.learned.checkpoint import CheckpointError
+    from ctrlbox.learned.pretrained import PRETRAINED_DIR, PretrainedError, ship
 
     experiment, chosen = load_with_budget(file, budget)
     cells = [c for c in experiment.cells if c.table == table and c.seed == 0]
@@ -205,7 +234,10 @@ def ship_cmd(
             "precision": result.get("precision", "fp32"),
             "git_commit": result["code"]["git_commit"],
         }
-        entry = ship(f"{cell.task}-{cell.model}", ckpt, summary, into or PRETRAINED_DIR)
+        try:
+            entry = ship(f"{cell.task}-{cell.model}", ckpt, summary, into or PRETRAINED_DIR)
+        except (CheckpointError, PretrainedError) as exc:  # the shipped set is as it was
+            fail(f"{cell.id}: {exc}; {shipped} policies shipped before it", code=1)
         err_console.print(
             f"shipped {entry['name']}: {entry['return_mean']:.3f} ± {entry['return_std']:.3f} "
             f"({cell.id})"

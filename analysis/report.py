@@ -16,7 +16,7 @@ from pathlib import Path
 
 from ctrlbox.analysis import figures
 from ctrlbox.analysis.report_conclusion import FAILS, HOLDS, conclusion
-from ctrlbox.analysis.report_inputs import Inputs, read_inputs
+from ctrlbox.analysis.report_inputs import LATENCY_FILE, Inputs, read_inputs
 from ctrlbox.analysis.report_tables import (
     _groups,
     dataset_table,
@@ -29,7 +29,14 @@ from ctrlbox.analysis.report_tables import (
     streaming_table,
     timestep_table,
 )
-from ctrlbox.analysis.results_table import BF16_MARK, MISSING, MODEL_NAMES, TASK_NAMES, action_noise
+from ctrlbox.analysis.results_table import (
+    BF16_MARK,
+    MISSING,
+    MODEL_NAMES,
+    TASK_NAMES,
+    action_noise,
+    group_cells,
+)
 from ctrlbox.learned.train import DEFAULT_PRECISION
 
 __all__ = ["FAILS", "HOLDS", "Inputs", "build_report", "make_figures", "read_inputs"]
@@ -75,17 +82,31 @@ def make_figures(inp: Inputs, out: Path) -> dict[str, Path | None]:
         loss.setdefault(title, {}).setdefault(label, []).append(trace)
     made["loss_curves"] = figures.loss_curves(loss, 100, fig_dir / "loss_curves.png")
 
+    seeds: dict[str, dict[str, list[float]]] = {}
+    for (dataset, model, options, compat), g in group_cells(
+        [c for c in exp.cells if c.dataset in timestep_keys and c.model in ("dt", "dlstm")],
+        inp.results,
+    ).items():
+        if compat != "paper":
+            continue
+        init = dict(options).get("timestep_init", "N(0, 1)")
+        label = "DLSTM" if model == "dlstm" else f"DT, timestep {init}"
+        title = f"σ = {action_noise(exp, dataset):g} V ({dataset})"
+        seeds.setdefault(title, {})[label] = g.means
+    made["timestep_seeds"] = figures.seed_dots(
+        seeds, 6.0, "DT's timestep embedding against DLSTM", fig_dir / "timestep_seeds.png"
+    )
+
     phase: dict[str, dict[str, list]] = {}
     _, _, _, by_sigma = noise_data(inp)
     for sigma, key in sorted(by_sigma.items()):
         panels = {}
-        for model in MODEL_NAMES:
-            probe = inp.probes.get(f"{key}.{model}.paper.s0")
-            if probe and probe.get("phase"):
-                panels[f"{MODEL_NAMES[model]} (seed 0)"] = probe["phase"]
-        if panels and key in inp.datasets:
+        for model in MODEL_NAMES:  # every model, a panel saying so where its probe is missing
+            probe = inp.probes.get(f"{key}.{model}.paper.s0") or {}
+            panels[f"{MODEL_NAMES[model]} (seed 0)"] = probe.get("phase") or []
+        if any(panels.values()) and key in inp.datasets:
             panels["expert (its data)"] = inp.datasets[key].get("phase", [])
-        if panels:
+        if any(panels.values()):
             phase[f"σ = {sigma:g} V"] = panels
     made["phase_portraits"] = figures.phase_portraits(phase, fig_dir / "phase_portraits.png")
 
@@ -116,6 +137,29 @@ def _figure(made: dict[str, Path | None], name: str, out: Path, caption: str, mi
     if path is None:
         return f"_Figure {name}: {MISSING} — {missing}_"
     return f"![{caption}]({path.relative_to(out).as_posix()})\n\n_{caption}_"
+
+
+def _damaged_section(inp: Inputs) -> list[str]:
+    """The files that are there but could not be used (none: no section)."""
+    if not inp.damaged:
+        return []
+    lines = [
+        "## Damaged input files",
+        "",
+        f"{len(inp.damaged)} files could not be used and are left out of everything below (a "
+        "cell whose result file is damaged reads *missing*); restore them, or delete them and "
+        "make them again:",
+        "",
+    ]
+    lines += [f"- `{path}`: {reason}" for path, reason in sorted(inp.damaged.items())]
+    return [*lines, ""]
+
+
+def _latency_missing(inp: Inputs) -> str:
+    path = inp.results_dir / LATENCY_FILE
+    if path in inp.damaged:
+        return f"`{path}` is damaged ({inp.damaged[path]}): write it again with `make bench-save`"
+    return f"no `{path}` yet (`make bench-save`)"
 
 
 def build_report(inp: Inputs, out: Path) -> Path:
@@ -163,6 +207,7 @@ def build_report(inp: Inputs, out: Path) -> Path:
         "- Paper values: `analysis/paper_values.toml` (with where each stands in the paper); "
         "— where the paper reports none.",
         "",
+        *_damaged_section(inp),
         "## Datasets",
         "",
         dataset_table(inp),
@@ -223,6 +268,15 @@ def build_report(inp: Inputs, out: Path) -> Path:
             "no timestep cells yet",
         ),
         "",
+        _figure(
+            made,
+            "timestep_seeds",
+            out,
+            "Return of DT with each timestep embedding and of DLSTM: a dot a seed, the bar "
+            "their mean; the dotted line is the best possible return (6.0).",
+            "no timestep cells yet",
+        ),
+        "",
         "### Clean labels on noisy states",
         "",
         labels_table(inp),
@@ -240,8 +294,9 @@ def build_report(inp: Inputs, out: Path) -> Path:
             made,
             "phase_portraits",
             out,
-            "α–α̇ of five evaluation episodes of each model "
-            "(stabilize, noise-free data, seed 0) beside five episodes of the expert's data.",
+            "α–α̇ of five evaluation episodes of DT, DLSTM and BC (stabilize, seed 0; "
+            "a row per σ of the expert's data) beside five episodes of that data; a panel "
+            "says where a model has no probe yet. Lines break where α wraps at ±π.",
             "no probe files yet (`ctrlbox grid probe`)",
         ),
         "",
@@ -262,7 +317,7 @@ def build_report(inp: Inputs, out: Path) -> Path:
             f"p99, torch and ONNX Runtime ({inp.latency_meta.get('date', '?')}, "
             f"{inp.latency_meta.get('machine', '?')}: "
             f"`{inp.latency_meta.get('command', 'make bench-save')}`).",
-            f"no `{inp.results_dir}/latency.json` yet (`make bench-save`)",
+            _latency_missing(inp),
         ),
         "",
         "## DLSTM in window and in streaming mode",

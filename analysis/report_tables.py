@@ -202,6 +202,10 @@ def _tq(stats: dict) -> str:
     return f"{stats['return_mean'] / best:.2f}"
 
 
+def _ratio(a: float, b: float) -> str:
+    return f"({a / b:.2f}x)" if b > 0 else "(—)"  # an old result without its CPU time: 0
+
+
 def precision_table(inp: Inputs) -> str:
     """The cells trained in both fp32 and bf16: returns, final loss, training CPU time; how many
     were trained in bf16 only (their returns are in the tables above)."""
@@ -219,7 +223,7 @@ def precision_table(inp: Inputs) -> str:
                 f"{b['mean']:.4f} ± {b['std']:.4f}",
                 f"{a['learning_curve'][-1]['loss']:.5f} / {b['learning_curve'][-1]['loss']:.5f}",
                 f"{a['train_cpu_seconds']:.0f} / {b['train_cpu_seconds']:.0f} s "
-                f"({a['train_cpu_seconds'] / b['train_cpu_seconds']:.2f}x)",
+                + _ratio(a["train_cpu_seconds"], b["train_cpu_seconds"]),
             ]
         )
     if not rows:

@@ -17,7 +17,7 @@ import numpy as np
 
 from ctrlbox.analysis.experiment import Cell, Experiment
 from ctrlbox.analysis.grid import result_path
-from ctrlbox.analysis.result_files import DamagedFile, load_result
+from ctrlbox.analysis.result_files import DamagedFileError, load_result
 
 MISSING = "missing"
 BF16_MARK = " ᵇ"  # after a per-seed number: the cell was trained in bf16
@@ -107,7 +107,7 @@ def load_results(
     damaged: dict[Path, str] | None = None,
 ) -> dict[str, dict[str, Any]]:
     """cell id -> result, for the experiment's cells that have a result file of its schema; a
-    damaged one (:class:`~ctrlbox.analysis.result_files.DamagedFile`) is left out, and entered
+    damaged one (:class:`~ctrlbox.analysis.result_files.DamagedFileError`) is left out, and entered
     in ``damaged`` (path -> what is wrong) where given."""
     budget = experiment.budget(budget_name)
     out = {}
@@ -115,7 +115,7 @@ def load_results(
         path = result_path(results, budget, cell, precision)
         try:
             res = load_result(path)
-        except DamagedFile as exc:
+        except DamagedFileError as exc:
             if damaged is not None:
                 damaged[exc.path] = exc.reason
             continue
@@ -139,11 +139,20 @@ def group_cells(cells: list[Cell], results: dict[str, dict[str, Any]]) -> dict[t
     return groups
 
 
-def load_paper_values(path: Path) -> dict[str, Any]:
-    """The paper's reported values (``analysis/paper_values.toml``); empty where there is none."""
+def load_paper_values(path: Path, damaged: dict[Path, str] | None = None) -> dict[str, Any]:
+    """The paper's reported values (``analysis/paper_values.toml``); empty where there is none,
+    and where the file is damaged (then entered in ``damaged``, path -> what is wrong)."""
+    from ctrlbox.analysis.result_files import read_bytes
+
     try:
-        return tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError):
+        data = read_bytes(path)
+        return {} if data is None else tomllib.loads(data.decode("utf-8"))
+    except (DamagedFileError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        if damaged is not None:
+            reason = (
+                exc.reason if isinstance(exc, DamagedFileError) else f"is not valid TOML: {exc}"
+            )
+            damaged[path] = reason
         return {}
 
 

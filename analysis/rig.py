@@ -205,11 +205,11 @@ def row_path(results: Path, row: str, seed: int) -> Path:
 
 
 def read_row(results: Path, row: str, seed: int) -> dict[str, Any] | None:
-    """The result of ``row`` at ``seed`` if one was written, else None."""
-    try:
-        return json.loads(row_path(results, row, seed).read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
+    """The result of ``row`` at ``seed`` if one was written, else None; a damaged one raises
+    :class:`~ctrlbox.analysis.result_files.DamagedFileError` (what is wrong with it)."""
+    from ctrlbox.analysis.result_files import load_rig
+
+    return load_rig(row_path(results, row, seed))
 
 
 def write_row(results: Path, summary: dict[str, Any]) -> Path:

@@ -19,9 +19,14 @@ new folder. A crash between the two renames leaves both complete folders (``.NAM
 ``.NAME.tmp-*``) next to the target, and :func:`load_checkpoint` says so.
 
 Loading refuses, with :class:`CheckpointError` and the reason, anything that does not fit:
-missing files, a JSON that does not parse, a tensor file whose SHA-256 differs from the recorded
-one (truncated or modified), a model kind, task or observation size other than the expected one,
-and weights whose names or shapes do not fit the config.
+missing files, a file that is not a regular file (a folder, a device, a symlink loop), a file over
+its cap (``config.json`` :data:`MAX_CONFIG_BYTES`; the weights the size their config implies plus
+:data:`WEIGHTS_MARGIN`, for a model of at most :data:`MAX_MODEL_BYTES`; the training state
+:data:`TRAINING_FACTOR` times that plus the margin), a JSON that does not parse or lacks its keys
+or has them of the wrong type, a tensor file whose SHA-256 differs from the recorded one
+(truncated or modified), a model kind, task or observation size other than the expected one, and
+weights whose names or shapes do not fit the config. Every file is read at most its cap: a symlink
+to ``/dev/zero`` is refused, not read until memory runs out.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -42,12 +48,19 @@ from safetensors.torch import save as st_save
 
 from ctrlbox.atomic import folder_mode, replace_folder, write_synced
 from ctrlbox.learned.models import MODELS, kind_of, make_config
+from ctrlbox.learned.safe_read import UnusableFileError, read_file
 
 FORMAT = "ctrlbox-checkpoint"
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 TRAINING_FILE = "training.safetensors"
+# Caps on what loading reads. The paper's models are 0.6-3.2 MB of weights; config.json holds the
+# meta and the training state's non-tensor part (kB).
+MAX_CONFIG_BYTES = 16 << 20
+MAX_MODEL_BYTES = 512 << 20  # the largest model (its state_dict) a config may ask for
+WEIGHTS_MARGIN = 1 << 20  # beyond the tensors' bytes: safetensors' header (4 kB for a DT)
+TRAINING_FACTOR = 3  # AdamW's two moments a parameter, and the step counters and RNG states
 
 
 class CheckpointError(Exception):
@@ -243,15 +256,21 @@ def checkpoint_info(folder: str | os.PathLike) -> dict[str, Any]:
 def _read_info(folder: Path, quiet: bool = False) -> dict[str, Any] | None:
     path = folder / CONFIG_FILE
     try:
-        info = json.loads(path.read_text())
-    except FileNotFoundError:
+        data = read_file(path, MAX_CONFIG_BYTES)
+        if data is None:
+            raise CheckpointError(f"checkpoint {folder} has no {CONFIG_FILE}")
+        try:
+            info = json.loads(data.decode("utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
+            raise CheckpointError(f"{path} does not parse as JSON: {e}") from None
+    except UnusableFileError as e:
         if quiet:
             return None
-        raise CheckpointError(f"checkpoint {folder} has no {CONFIG_FILE}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"checkpoint file {e}") from None
+    except CheckpointError:
         if quiet:
             return None
-        raise CheckpointError(f"{path} does not parse as JSON: {e}") from None
+        raise
     if not isinstance(info, dict) or info.get("format") != FORMAT:
         if quiet:
             return None
@@ -266,14 +285,70 @@ def _read_info(folder: Path, quiet: bool = False) -> dict[str, Any] | None:
     missing = [k for k in ("kind", "config", "meta", "weights_sha256") if k not in info]
     if missing:
         raise CheckpointError(f"{path} lacks {', '.join(missing)}")
+    problem = _info_problem(info)
+    if problem:
+        raise CheckpointError(f"{path} is damaged: {problem}")
     return info
 
 
-def _read_tensors(path: Path, sha256: str) -> dict[str, torch.Tensor]:
+def _is_sha256(value: Any) -> bool:
+    return (
+        isinstance(value, str) and len(value) == 64 and all(c in "0123456789abcdef" for c in value)
+    )
+
+
+def _finite_numbers(value: Any, n: int | None = None, positive: bool = False) -> bool:
+    ok = isinstance(value, list) and (n is None or len(value) == n)
+    return ok and all(
+        isinstance(v, int | float)
+        and not isinstance(v, bool)
+        and math.isfinite(v)
+        and (v > 0 or not positive)
+        for v in value
+    )
+
+
+def _number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _info_problem(info: dict[str, Any]) -> str | None:
+    """What is wrong with the keys of a parsed config.json, or None (the config's own fields
+    are checked by :func:`make_config` when the model is built)."""
+    kind, config, meta = info["kind"], info["config"], info["meta"]
+    if not isinstance(kind, str):
+        return f"`kind` is {kind!r}, not a model name ({', '.join(MODELS)})"
+    if not isinstance(config, dict):
+        return f"`config` is a {type(config).__name__}, not an object"
+    if not isinstance(meta, dict):
+        return f"`meta` is a {type(meta).__name__}, not an object"
+    for key in ("weights_sha256", "training_sha256"):
+        if key in info and not _is_sha256(info[key]):
+            return f"`{key}` is {info[key]!r}, not a SHA-256 (64 hex digits)"
+    if not isinstance(meta.get("task"), str):
+        return f"`meta.task` is {meta.get('task')!r}, not a task name"
+    obs_dim = meta.get("obs_dim")
+    if isinstance(obs_dim, bool) or not isinstance(obs_dim, int) or obs_dim < 1:
+        return f"`meta.obs_dim` is {obs_dim!r}, not a positive integer"
+    for key, positive in (("state_mean", False), ("state_std", True)):
+        if not _finite_numbers(meta.get(key), obs_dim, positive):
+            must = "positive finite numbers" if positive else "finite numbers"
+            return f"`meta.{key}` must be a list of {obs_dim} {must}, is {meta.get(key)!r:.60}"
+    for key in ("max_action", "return_scale"):
+        if key in meta and not (_number(meta[key]) and meta[key] > 0):
+            return f"`meta.{key}` is {meta[key]!r}, not a positive finite number"
+    if meta.get("target_return") is not None and not _number(meta["target_return"]):
+        return f"`meta.target_return` is {meta['target_return']!r}, not a finite number"
+    return None
+
+
+def _read_tensors(path: Path, sha256: str, max_bytes: int) -> dict[str, torch.Tensor]:
     try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise CheckpointError(f"checkpoint file {path} is missing") from None
+        data = read_file(path, max_bytes)
+    except UnusableFileError as e:
+        raise CheckpointError(f"checkpoint file {e}") from None
+    if data is None:
+        raise CheckpointError(f"checkpoint file {path} is missing")
     digest = hashlib.sha256(data).hexdigest()
     if digest != sha256:
         raise CheckpointError(
@@ -343,16 +418,48 @@ def load_checkpoint(
         )
     if kind not in MODELS:
         raise CheckpointError(f"checkpoint {folder} has unknown model kind {kind!r}")
-    try:
-        config = make_config(kind, **info["config"])
-    except (TypeError, ValueError) as e:
-        raise CheckpointError(f"checkpoint {folder} has an invalid {kind} config: {e}") from None
-    weights = _read_tensors(folder / WEIGHTS_FILE, info["weights_sha256"])
+    config = _make_config(folder, kind, info["config"], meta)
+    model_bytes = _model_bytes(folder, kind, config)
+    weights = _read_tensors(
+        folder / WEIGHTS_FILE, info["weights_sha256"], model_bytes + WEIGHTS_MARGIN
+    )
     with torch.random.fork_rng(devices=[]):  # building the model must not move the global RNG
         model = MODELS[kind][1](config)
     _check_fit(folder, model, weights)
     model.load_state_dict(weights, strict=True)
     return model.eval(), config, meta
+
+
+def _make_config(folder: Path, kind: str, fields: dict[str, Any], meta: dict[str, Any]) -> Any:
+    try:
+        config = make_config(kind, **fields)
+    except (TypeError, ValueError, OverflowError) as e:
+        raise CheckpointError(f"checkpoint {folder} has an invalid {kind} config: {e}") from None
+    state_dim = getattr(config, "state_dim", None)
+    if state_dim != meta["obs_dim"]:
+        raise CheckpointError(
+            f"{folder / CONFIG_FILE} is damaged: its config's state_dim {state_dim!r} is not "
+            f"meta.obs_dim {meta['obs_dim']}"
+        )
+    return config
+
+
+def _model_bytes(folder: Path, kind: str, config: Any) -> int:
+    """The bytes of the state_dict ``config`` makes, measured on torch's meta device (nothing
+    allocated); a config asking for more than :data:`MAX_MODEL_BYTES` is refused."""
+    try:
+        with torch.random.fork_rng(devices=[]), torch.device("meta"):
+            shapes = MODELS[kind][1](config).state_dict()
+    except (TypeError, ValueError, RuntimeError, OverflowError) as e:
+        raise CheckpointError(f"checkpoint {folder} has an invalid {kind} config: {e}") from None
+    size = sum(v.numel() * v.element_size() for v in shapes.values())
+    if size > MAX_MODEL_BYTES:
+        raise CheckpointError(
+            f"{folder / CONFIG_FILE} asks for a {kind} model of {size / (1 << 20):.0f} MiB of "
+            f"weights, more than the {MAX_MODEL_BYTES >> 20} MiB ctrlbox loads: the config is "
+            "damaged"
+        )
+    return size
 
 
 def _check_fit(folder: Path, model: torch.nn.Module, weights: dict[str, torch.Tensor]) -> None:
@@ -384,8 +491,13 @@ def load_training_state(folder: str | os.PathLike) -> dict[str, Any] | None:
     info = checkpoint_info(folder)
     if "training_state" not in info:
         return None
-    tensors = _read_tensors(folder / TRAINING_FILE, info.get("training_sha256", ""))
+    kind = info["kind"]
+    if kind not in MODELS:
+        raise CheckpointError(f"checkpoint {folder} has unknown model kind {kind!r}")
+    config = _make_config(folder, kind, info["config"], info["meta"])
+    cap = TRAINING_FACTOR * _model_bytes(folder, kind, config) + WEIGHTS_MARGIN
+    tensors = _read_tensors(folder / TRAINING_FILE, info.get("training_sha256", ""), cap)
     try:
         return _from_json_tree(info["training_state"], tensors)
-    except KeyError as e:
-        raise CheckpointError(f"{folder / TRAINING_FILE} lacks tensor {e}") from None
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{folder / TRAINING_FILE} does not fit {CONFIG_FILE}: {e}") from None

@@ -37,6 +37,7 @@ import numpy as np
 import ctrlbox
 from ctrlbox.atomic import replace_folder
 from ctrlbox.learned.episodes import DatasetError, check_episode, trajectory_quality
+from ctrlbox.learned.safe_read import UnusableFileError, read_file
 from ctrlbox.results import EpisodeResult
 from ctrlbox.tasks import get_task
 
@@ -265,16 +266,37 @@ def dataset_path(dataset_id: str) -> Path:
     return path
 
 
+MAX_METADATA_BYTES = 64 << 20  # metadata.json lists every episode's return: ~20 bytes each
+
+
+def _read_metadata(path: Path) -> Any:
+    """The parsed ``metadata.json`` at ``path``, read at most :data:`MAX_METADATA_BYTES` (a
+    symlink to ``/dev/zero`` is refused, not read until memory runs out); OSError or ValueError
+    (JSONDecodeError, UnicodeDecodeError, UnusableFileError) when it cannot be read."""
+    data = read_file(path, MAX_METADATA_BYTES)
+    if data is None:
+        raise FileNotFoundError(f"no such file: {path}")
+    return json.loads(data.decode("utf-8"))
+
+
 def dataset_info(dataset_id: str) -> dict[str, Any]:
     """The ctrlbox metadata of dataset ``dataset_id`` (task, behaviour, quality, returns, ...)."""
     path = dataset_path(dataset_id) / "data" / "metadata.json"
     try:
-        raw = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+        raw = _read_metadata(path)
+    except UnusableFileError as exc:  # a folder, a device, a symlink loop: the message names it
+        raise DatasetError(f"dataset {dataset_id}: {exc}") from exc
+    except (OSError, ValueError) as exc:
         raise DatasetError(f"dataset {dataset_id}: unreadable {path}: {exc}") from exc
-    if METADATA_KEY not in raw:
+    if not isinstance(raw, dict) or not isinstance(raw.get(METADATA_KEY), dict):
         raise DatasetError(f"dataset {dataset_id} was not written by ctrlbox (no ctrlbox metadata)")
-    return raw[METADATA_KEY]
+    meta = raw[METADATA_KEY]
+    if not isinstance(meta.get("task"), str):
+        raise DatasetError(
+            f"dataset {dataset_id}: {path} is damaged: its task is {meta.get('task')!r}, not a "
+            "task name"
+        )
+    return meta
 
 
 def load_episodes(dataset_id: str) -> list[dict[str, Any]]:
@@ -339,7 +361,7 @@ def list_datasets() -> list[DatasetRow]:
     for dataset_id in _local_ids(root):
         path = root / dataset_id
         try:
-            raw = json.loads((path / "data" / "metadata.json").read_text())
+            raw = _read_metadata(path / "data" / "metadata.json")
             if METADATA_KEY not in raw:
                 continue  # a Minari dataset, but not one of ours
             meta = raw[METADATA_KEY]

@@ -47,6 +47,7 @@ import numpy as np
 from ctrlbox.atomic import file_mode
 
 INPUTS = ("states", "actions", "returns_to_go", "timesteps", "attention_mask")
+MAX_ONNX_BYTES = 1 << 30  # an export is its weights (0.6-3.2 MB here) and a graph of kB
 
 
 class ExportError(Exception):
@@ -260,6 +261,14 @@ class OnnxPolicy:
     def __init__(self, path: str | os.PathLike, threads: int = 1) -> None:
         import onnxruntime as ort
 
+        from ctrlbox.learned.safe_read import UnusableFileError, check_file
+
+        try:  # a folder, a device or a symlink loop is refused before ONNX Runtime opens it
+            found = check_file(path, MAX_ONNX_BYTES)
+        except UnusableFileError as exc:
+            raise ValueError(f"ONNX model {exc}") from None
+        if not found:
+            raise ValueError(f"no ONNX model at {path}")
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
@@ -276,8 +285,13 @@ class OnnxPolicy:
             ) from None
         props = self.session.get_modelmeta().custom_metadata_map
         self.kind: str = props.get("ctrlbox.kind", "")
-        self.config: dict[str, Any] = json.loads(props.get("ctrlbox.config", "{}"))
-        self.meta: dict[str, Any] = json.loads(props.get("ctrlbox.meta", "{}"))
+        try:
+            self.config: dict[str, Any] = json.loads(props.get("ctrlbox.config", "{}"))
+            self.meta: dict[str, Any] = json.loads(props.get("ctrlbox.meta", "{}"))
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: its ctrlbox metadata does not parse ({exc})") from None
+        if not isinstance(self.config, dict) or not isinstance(self.meta, dict):
+            raise ValueError(f"{path}: its ctrlbox metadata are not objects")
         self.weights_sha256: str = props.get("ctrlbox.weights_sha256", "")
         # A dynamic axis has a name (a str) for its size; an old export's batch is the int 1.
         self._inputs = {i.name: tuple(i.shape) for i in self.session.get_inputs()}

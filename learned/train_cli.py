@@ -200,6 +200,7 @@ def _resume_hint(out: Path) -> str:
 
 def _train(**values: Any) -> None:
     from ctrlbox.cli_output import progress_bar
+    from ctrlbox.learned.checkpoint import CheckpointError
     from ctrlbox.learned.datasets import DatasetError, dataset_info
     from ctrlbox.learned.models import MODELS
     from ctrlbox.learned.train import TrainConfig, resolve_device, resolve_precision
@@ -247,7 +248,7 @@ def _train(**values: Any) -> None:
             )
     except KeyboardInterrupt:
         fail(f"interrupted: {_resume_hint(out)}", code=130)
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, FileNotFoundError, CheckpointError) as exc:  # a damaged --resume folder
         fail(str(exc))
     except OSError as exc:  # a full disk while saving: the last complete checkpoint stays
         fail(f"training stopped: {exc.strerror or exc}; {_resume_hint(out)}", code=1)
@@ -309,17 +310,44 @@ train = _build_train()
 
 
 def export(
-    checkpoint: Annotated[Path, typer.Option(help="Checkpoint folder from `ctrlbox train`.")],
-    onnx: Annotated[Path, typer.Option(help="ONNX file to write.")],
+    checkpoint: Annotated[
+        str,
+        typer.Option(
+            help="Checkpoint folder from `ctrlbox train`, or pretrained:NAME of a shipped policy."
+        ),
+    ],
+    onnx: Annotated[Path, typer.Option("--onnx", "--out", help="ONNX file to write.")],
     force: Annotated[bool, typer.Option(help="Replace an existing --onnx file.")] = False,
 ) -> None:
     """Export a checkpoint's policy to ONNX, to run it through ONNX Runtime.
 
+    A shipped policy is exported to a file of yours, never into the installed package; without
+    -o onnx_path, `-o runtime=onnx` runs the export at ~/.cache/ctrlbox/onnx/NAME-SHA.onnx.
     Example: ctrlbox export --checkpoint runs/dlstm --onnx runs/dlstm/policy.onnx
     """
     from ctrlbox.learned.checkpoint import CheckpointError, checkpoint_info
     from ctrlbox.learned.export import ExportError, export_onnx
+    from ctrlbox.learned.pretrained import (
+        PREFIX,
+        PretrainedError,
+        inside_shipped_set,
+        onnx_cache_path,
+        resolve,
+    )
 
+    folder = Path(checkpoint)
+    if checkpoint.startswith(PREFIX):
+        try:
+            folder = resolve(checkpoint)  # its files checked against the index's SHA-256
+            sha = checkpoint_info(folder)["weights_sha256"]
+        except (PretrainedError, CheckpointError) as exc:
+            fail(str(exc))
+        if inside_shipped_set(onnx):
+            fail(
+                f"--onnx {onnx} is inside the installed package's shipped policies: write it "
+                "elsewhere; `-o runtime=onnx` looks for it at "
+                f"{onnx_cache_path(checkpoint.removeprefix(PREFIX), sha)}"
+            )
     if onnx.is_dir():
         fail(f"--onnx {onnx} is a folder: name the file to write, e.g. {onnx / 'policy.onnx'}")
     if onnx.suffix != ".onnx":
@@ -327,8 +355,8 @@ def export(
     if onnx.exists() and not force:
         fail(f"{onnx} exists: pass --force to replace it, or choose another --onnx")
     try:
-        checkpoint_info(checkpoint)  # refuse a wrong folder before the slow export
-        export_onnx(checkpoint, onnx, progress=lambda text: err_console.print(f"export: {text}"))
+        checkpoint_info(folder)  # refuse a wrong folder before the slow export
+        export_onnx(folder, onnx, progress=lambda text: err_console.print(f"export: {text}"))
     except (CheckpointError, ExportError, ValueError, FileNotFoundError) as exc:
         fail(str(exc))
     except KeyboardInterrupt:
