@@ -193,6 +193,8 @@ def print_summary(s: dict, console: Console) -> None:
     table.add_row(
         "deadline misses" + ("" if paced else " (compute > period)"), str(s["deadline_misses"])
     )
+    if paced and s.get("compute_over_period") is not None:
+        table.add_row("steps with compute > period", f"{s['compute_over_period']:.2%}")
     if s.get("jitter_us"):
         jit = s["jitter_us"]
         table.add_row(
@@ -209,6 +211,8 @@ def print_summary(s: dict, console: Console) -> None:
             "states missed / late",
             f"{stats.get('missed_states', 0)} / {stats.get('late_states', 0)}",
         )
+        if stats.get("behind_states"):
+            table.add_row("states the device sent behind real time", str(stats["behind_states"]))
         if "rtt_us" in stats:
             rtt = stats["rtt_us"]
             table.add_row("round trip p50 / p99", f"{rtt['p50']:.0f} / {rtt['p99']:.0f} µs")

@@ -61,6 +61,75 @@ def check_size(episodes: int, batch_size: int, horizon: int, dt: float = 0.004) 
         )
 
 
+# A real-time run (a rig, --realtime) whose compute takes longer than the control period on more
+# than this share of its steps is not keeping up: the summary warns, naming the fixes.
+OVERRUN_WARN_SHARE = 0.01
+
+
+def overrun_share(result: RunResult) -> float:
+    """The share of the run's steps whose compute (``latency_us``) exceeded the period."""
+    total = sum(len(e.latency_us) for e in result.episodes)
+    over = sum(int(np.count_nonzero(e.latency_us > e.dt * 1e6)) for e in result.episodes)
+    return over / total if total else 0.0
+
+
+WRAPPED = ("swingup", "stabilizer", "first", "second")  # HandoverSupervisor, TimedHandover
+
+
+def _parts(controller: object) -> list[object]:
+    """``controller`` and the controllers it wraps (handover, takeover)."""
+    out, todo = [], [controller]
+    while todo:
+        c = todo.pop()
+        out.append(c)
+        todo += [getattr(c, a) for a in WRAPPED if hasattr(c, a)]
+    return out
+
+
+def speed_advice(controller: object | None) -> str:
+    """What makes a step of ``controller`` faster, for a message: DLSTM's streaming step, ONNX
+    Runtime for a learned policy, otherwise fewer threads or fewer background jobs."""
+    fixes = []
+    for c in _parts(controller) if controller is not None else []:
+        kind = getattr(c, "kind", "")
+        if kind == "dlstm" and not getattr(c, "streaming", True):
+            fixes.append("-o streaming=true (DLSTM's streaming step)")
+        if kind and getattr(getattr(c, "options", None), "runtime", "") == "torch":
+            fixes.append("-o runtime=onnx (ONNX Runtime)")
+    fixes.append("fewer threads (-o threads=1 for a learned policy) or fewer background jobs")
+    return ", ".join(dict.fromkeys(fixes))
+
+
+def overrun_warning(result: RunResult, controller: object | None = None) -> str | None:
+    """One line when a real-time run's compute exceeded the period on over 1 % of its steps."""
+    share = overrun_share(result)
+    if not result.paced or share <= OVERRUN_WARN_SHARE or not result.episodes:
+        return None
+    period_ms = result.episodes[0].dt * 1e3
+    return (
+        f"{share:.1%} of the steps computed longer than the {period_ms:g} ms period (over "
+        f"{OVERRUN_WARN_SHARE:.0%}): the loop did not keep up with real time; try "
+        f"{speed_advice(controller)}"
+    )
+
+
+def fit_realtime(controller: object, dt: float) -> list[str]:
+    """Make ``controller`` (and those it wraps) fit a real-time period of ``dt`` s before a run.
+
+    A controller that measured its step at construction (a learned policy's warm-up) offers
+    ``fit_period(dt)``: it switches to a fast path and returns the line that says so, or raises
+    ControllerError naming the fix. The lines to print are returned.
+    """
+    notes = []
+    for c in _parts(controller):
+        fit = getattr(c, "fit_period", None)
+        if callable(fit):
+            note = fit(dt)
+            if note:
+                notes.append(note)
+    return notes
+
+
 @dataclass(frozen=True)
 class LoopConfig:
     """How the loop runs.

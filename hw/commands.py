@@ -115,7 +115,7 @@ def emulate(
                     f"{flag} is not available with --mcu: the firmware injects no faults "
                     "(leave it out, or run the Python emulator without --mcu)"
                 )
-        _exec_mcu_bench(
+        _run_mcu_bench(
             link=link,
             rate=rate,
             watchdog_ms=watchdog_ms,
@@ -215,6 +215,8 @@ def build_firmware(settings: dict[str, str], targets: tuple[str, ...] = ("firmwa
     import subprocess
     import sys
 
+    from ctrlbox.children import die_with_parent
+
     if not (FIRMWARE_DIR / "Makefile").exists():
         raise RuntimeError(
             "--mcu needs the firmware sources (hw/firmware of a ctrlbox clone), and this "
@@ -224,6 +226,7 @@ def build_firmware(settings: dict[str, str], targets: tuple[str, ...] = ("firmwa
         ["make", "-s", "--no-print-directory", "-C", str(FIRMWARE_DIR), "tools-ok"],
         capture_output=True,
         text=True,
+        preexec_fn=die_with_parent(),
     )
     if tools.returncode != 0:
         missing = (tools.stdout.strip() or tools.stderr.strip() or "make failed").splitlines()[-1]
@@ -248,6 +251,7 @@ def build_firmware(settings: dict[str, str], targets: tuple[str, ...] = ("firmwa
         ],
         capture_output=True,
         text=True,
+        preexec_fn=die_with_parent(),  # make (not its compilers) dies with emulate
     )
     if done.returncode != 0:
         lines = (done.stderr.strip() or done.stdout.strip() or "no output").splitlines()
@@ -255,7 +259,7 @@ def build_firmware(settings: dict[str, str], targets: tuple[str, ...] = ("firmwa
     return FIRMWARE_DIR / build
 
 
-def _exec_mcu_bench(
+def _run_mcu_bench(
     *,
     link: Path | None,
     rate: float,
@@ -269,13 +273,15 @@ def _exec_mcu_bench(
     duration: float | None,
     board: str,
 ):
-    """Build what is missing and replace this process by the bench (hw/firmware/sim/bench.c).
+    """Build what is missing and run the bench (hw/firmware/sim/bench.c) as a child, to its end.
 
-    The bench prints the "listening on" line itself, and signals reach it directly.
+    The bench prints the "listening on" line itself. It runs in its own process group and dies
+    with this process (ctrlbox.children): SIGINT and SIGTERM here are passed on to it (it writes
+    its stats, removes the link and prints its summary), and if this process is killed outright
+    (SIGKILL) the kernel sends the bench SIGTERM. This command exits with the bench's status.
     """
     import json
     import math
-    import os
     import sys
 
     from ctrlbox.cli_output import fail
@@ -332,7 +338,16 @@ def _exec_mcu_bench(
         argv += ["--duration", repr(float(duration))]
     sys.stdout.flush()
     sys.stderr.flush()
+    from ctrlbox.children import Child, exit_status
+
     try:
-        os.execv(bench, argv)
+        bench_process = Child(argv)
     except OSError as exc:
         fail(f"cannot start the bench {bench}: {exc}", code=1)
+    restore = bench_process.forward_signals()
+    try:
+        code = bench_process.wait()
+    finally:
+        bench_process.stop()  # on any way out of here: no bench left behind
+        restore()
+    raise typer.Exit(exit_status(code))

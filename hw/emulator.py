@@ -5,7 +5,8 @@
 absolute tick grid. Every tick it reads the host's messages, applies the last command as a
 zero-order hold until the next tick, and streams FURUTA_STATE, as firmware would from power-up.
 Faults can be injected (dropped states, corrupted bytes, delay, a yanked cable) to exercise the
-host's side of the wire.
+host's side of the wire. A tick that starts over a period late (a busy machine) sends its state
+with FURUTA_STATUS_BEHIND, so that a host whose states stopped can say the device fell behind.
 
 Buffering: the emulator keeps its own slave descriptor open, so the master never sees EIO while no
 host is connected, and its writes never block (a full buffer loses the frame, the device goes on).
@@ -203,7 +204,9 @@ class Emulator:
                     continue
                 late = now - next_tick
                 stats.lateness_us.append(late / 1e3)
-                if late > period_ns:
+                # Behind real time: this sample leaves over a period late (FURUTA_STATUS_BEHIND).
+                self.behind = late > period_ns
+                if self.behind:
                     stats.missed_ticks += 1
                 state = self._tick(tick, next_tick - t0)
                 if state is not None and delay_ns:
@@ -236,6 +239,7 @@ class Emulator:
     def _reset_device(self) -> None:
         self.voltage = 0.0  # applied now, V
         self.enabled = self.watchdog_tripped = self.fault = self.clamped = False
+        self.behind = False  # this tick started over a period late
         self.command_seq = 0  # seq of the last command applied
         # Wall-clock time (perf_counter_ns) of the last command. The watchdog runs on the wall
         # clock, not on device time: after a stall the emulator catches up several ticks at once,
@@ -293,6 +297,8 @@ class Emulator:
             flags |= m.FURUTA_STATUS_VOLTAGE_CLAMPED
         if self.fault:
             flags |= m.FURUTA_STATUS_FAULT
+        if self.behind:
+            flags |= m.FURUTA_STATUS_BEHIND
         return flags
 
     def _handle_host(self, t_ns: int) -> None:

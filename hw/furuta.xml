@@ -23,6 +23,9 @@
       <entry value="8" name="FURUTA_STATUS_FAULT">
         <description>A fault is active (see FURUTA_FAULT); the motor is disabled.</description>
       </entry>
+      <entry value="16" name="FURUTA_STATUS_BEHIND">
+        <description>The device fell behind real time: this sample was taken over a period late (a tick that came while the previous one was still being handled, or a simulated device behind the wall clock), so states reach the host late.</description>
+      </entry>
     </enum>
     <enum name="FURUTA_FAULT_CODE">
       <description>Why the device reported a fault.</description>

@@ -11,6 +11,12 @@ Safety: the command passes the soft arm limit and the voltage clamp; the run sto
 when no state arrives for ``stale_periods`` periods, when |θ| exceeds ``arm_limit`` or the state
 leaves the task's box, or when the device reports a fault; :meth:`stop` sends zero volts with the
 motor disabled and is called on every exit path.
+
+Stale states: the host's limit is kept below the device's watchdog (FURUTA_CONFIG.watchdog_ms),
+so that the host, not the device, notices a silence first and says why. When it stops for one,
+the motor is zeroed first, then the link is read a moment longer to tell a device that fell
+behind real time (its states carry FURUTA_STATUS_BEHIND, as the emulators' do when the machine is
+busy) from a lost link or device; the message says which, and names the option.
 """
 
 from __future__ import annotations
@@ -26,11 +32,31 @@ import numpy as np
 
 from ctrlbox.controllers.base import ControllerError, bounded, parse_options
 from ctrlbox.estimators import KalmanRateEstimator
-from ctrlbox.hw.link import Link
+from ctrlbox.hw.link import DEVICE_SYSTEM_ID, Link
 from ctrlbox.model import FurutaModel
 from ctrlbox.results import percentiles
 from ctrlbox.targets.base import TargetConfig, TargetError
 from ctrlbox.tasks.spec import out_of_bounds, soft_arm_limit
+
+# The stale-state limit, in control periods: 50 = 200 ms at 250 Hz. Measured on the 2-core
+# development VM with two trainings at nice 19 (and other test runs) loading both cores, load
+# average 3-6, a third of the CPU time stolen by the hypervisor: a 1 ms sleep loop at nice 0 over
+# 60 s woke up to 137 ms late (p99 3-11 ms; 33-126 gaps over 20 ms, 2-21 over 50 ms, 0-3 over
+# 100 ms), and README's 60 s LQR run through the Python emulator saw worst state gaps of 26.7,
+# 98.6 and 122.8 ms in three runs (131.6 ms in a fourth). The old 5 periods (20 ms) ended such
+# runs 3 times of 3, 25 (100 ms) would have ended one of the three. 200 ms covers the worst
+# stall measured with a margin, and stays 12 periods below `ctrlbox emulate`'s 250 ms watchdog
+# (tests/hw/test_load.py checks it); against a stricter device watchdog the host uses less
+# (stale_limit: a period below it, e.g. 11 periods = 44 ms for the firmware's 50 ms).
+DEFAULT_STALE_PERIODS = 50
+STALE_GRACE_S = 0.25  # after a stale stop (motor zeroed), how long to look for the device's word
+
+
+def stale_limit(periods: int, dt: float, watchdog_ms: float) -> int:
+    """The stale limit the host uses, in periods: ``periods``, or less where ``periods`` periods
+    would not end a period before the device's watchdog trips (at least 1)."""
+    below_watchdog = math.floor(watchdog_ms / 1e3 / dt + 1e-9) - 1
+    return max(1, min(periods, below_watchdog))
 
 
 @dataclass(frozen=True)
@@ -41,7 +67,8 @@ class HwOptions:
         ``ctrlbox-<time>.tlog`` in the working folder; ``none``: no log.
     zero : ``rest`` (zero at rest: arm centred, pendulum hanging) or ``device`` (use the counts).
     arm_limit : stop when |θ| exceeds this, rad, in (0, π].
-    stale_periods : stop when no state arrives for this many control periods.
+    stale_periods : stop when no state arrives for this many control periods (kept a period
+        below the device's watchdog, see :func:`stale_limit`).
     handshake_timeout : seconds to wait for the device's configuration.
     rest_seconds : the encoders must be still this long for ``zero="rest"``.
     rest_timeout : give up zeroing after this many seconds.
@@ -50,7 +77,7 @@ class HwOptions:
     tlog: str = "auto"
     zero: str = bounded("rest", choices=("rest", "device"))
     arm_limit: float = bounded(1.8, 0.0, math.pi, low_open=True)
-    stale_periods: int = bounded(5, 1, 1000)
+    stale_periods: int = bounded(DEFAULT_STALE_PERIODS, 1, 1000)
     handshake_timeout: float = bounded(3.0, 0.0, 600.0, low_open=True)
     rest_seconds: float = bounded(0.5, 0.0, 60.0, low_open=True)
     rest_timeout: float = bounded(10.0, 0.0, 3600.0, low_open=True)
@@ -63,6 +90,7 @@ class HwStats:
     states: int = 0
     missed_states: int = 0  # by FURUTA_STATE.seq
     late_states: int = 0  # states that arrived while an older one was still unread
+    behind_states: int = 0  # states the device flagged FURUTA_STATUS_BEHIND (it fell behind)
     commands: int = 0
     faults: list[str] = field(default_factory=list)
     rtt_us: array = field(default_factory=lambda: array("d"))  # 8 bytes a step, not a float
@@ -111,6 +139,8 @@ class HwTarget:
         self._pending: Any = None
         self._queue: list[Any] = []
         self._last_heartbeat = 0.0
+        self._last_behind = False  # the device's last state or heartbeat said it fell behind
+        self.stale_periods = self.options.stale_periods  # until the device's watchdog is known
         try:
             self.device_config = self._handshake()
         except ConnectionError as exc:
@@ -152,6 +182,23 @@ class HwTarget:
         self.counts_per_rev = int(cfg.counts_per_rev)
         self.voltage_limit = min(self.voltage_limit, float(cfg.voltage_limit))
         self.watchdog_ms = int(cfg.watchdog_ms)
+        asked = self.options.stale_periods
+        self.stale_periods = stale_limit(asked, self.dt, self.watchdog_ms)
+        if self.stale_periods < asked:
+            from ctrlbox.cli_output import err_console
+
+            err_console.print(
+                f"note: stale_periods={asked} ({asked * self.dt * 1e3:.0f} ms) is not a period "
+                f"below the device's {self.watchdog_ms} ms watchdog: the host stops after "
+                f"{self.stale_periods} periods ({self.stale_s * 1e3:.0f} ms) without a state",
+                highlight=False,
+                soft_wrap=True,
+            )
+
+    @property
+    def stale_s(self) -> float:
+        """The stale-state limit in use, s."""
+        return self.stale_periods * self.dt
 
     def _poll(self, timeout: float) -> list[Any]:
         try:
@@ -160,26 +207,83 @@ class HwTarget:
             raise TargetError(f"{exc} ({self.port})") from exc
 
     def _next_state(self, timeout: float) -> Any:
-        """The oldest unread FURUTA_STATE, waiting up to ``timeout`` s; faults raise."""
+        """The oldest unread FURUTA_STATE, waiting up to ``timeout`` s; faults raise.
+
+        The link is always read once more at the deadline: a host that was itself stalled past
+        it finds the states that arrived meanwhile, instead of calling the device silent.
+        """
         deadline = time.monotonic() + timeout
         while True:
             if self._queue:
                 return self._queue.pop(0)
             remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            self._take(self._poll(max(remaining, 0.0)))
+            if not self._queue and remaining <= 0:
                 return None
-            self._take(self._poll(remaining))
 
     def _take(self, messages: list[Any]) -> None:
         """Queue the states of ``messages``; a fault raises."""
         for msg in messages:
             kind = msg.get_type()
+            self._note_behind(msg)
             if kind == "FURUTA_STATE":
                 self._queue.append(msg)
             elif kind == "FURUTA_FAULT":
                 text = f"device fault {msg.code}: {msg.text}"
                 self.hw.faults.append(text)
                 raise TargetError(text)
+
+    def _note_behind(self, msg: Any) -> None:
+        """Remember a device's word that it fell behind real time (a state's or heartbeat's
+        FURUTA_STATUS_BEHIND)."""
+        kind = msg.get_type()
+        if kind == "FURUTA_STATE":
+            flags = msg.status
+        elif kind == "HEARTBEAT" and msg.get_srcSystem() == DEVICE_SYSTEM_ID:
+            flags = msg.custom_mode
+        else:
+            return
+        self._last_behind = bool(flags & self.module.FURUTA_STATUS_BEHIND)
+        if self._last_behind and kind == "FURUTA_STATE":
+            self.hw.behind_states += 1
+
+    def _stale_stop(self, what: str) -> TargetError:
+        """The error of a stop for stale states: the motor zeroed first, then why, and the option.
+
+        ``what`` says what was waited for. A device that said it fell behind real time (BEHIND on
+        its last message before the silence, or on one that arrives in the next
+        ``STALE_GRACE_S``: the late states of a device catching up) is named as the cause;
+        otherwise the link or the device is taken as lost.
+        """
+        self.stop()
+        lost, behind = None, self._last_behind
+        deadline = time.monotonic() + STALE_GRACE_S
+        while not behind and lost is None:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            try:
+                for msg in self.link.poll(remaining):
+                    self._note_behind(msg)
+                    behind = behind or self._last_behind
+            except ConnectionError as exc:
+                lost = str(exc)
+        periods, watchdog = self.stale_periods, getattr(self, "watchdog_ms", None)
+        most = stale_limit(1000, self.dt, watchdog) if watchdog else 1000
+        limit = f"now {periods} = {periods * self.dt * 1e3:.0f} ms" + (
+            f"; at most {most} below the device's {watchdog} ms watchdog" if watchdog else ""
+        )
+        if behind:
+            return TargetError(
+                f"{what}: the device fell behind real time (it said so in its states; the "
+                f"machine is busy?): allow more with --target-option stale_periods=N ({limit}), "
+                "or stop background jobs"
+            )
+        cause = f"link or device lost ({lost})" if lost else "link or device lost"
+        return TargetError(
+            f"{what}: {cause}; check the cable and the device (or `ctrlbox emulate`), or allow a "
+            f"longer silence with --target-option stale_periods=N ({limit})"
+        )
 
     def _drop_unread(self) -> None:
         """Read what waits on the link and drop its states (faults still raise): they were sampled
@@ -198,9 +302,9 @@ class HwTarget:
         need = max(1, round(self.options.rest_seconds / self.dt))
         still, last = 0, None
         while time.monotonic() < deadline:
-            msg = self._next_state(self.options.stale_periods * self.dt + 0.5)
+            msg = self._next_state(self.stale_s + 0.5)
             if msg is None:
-                raise TargetError(f"no state from {self.port} while zeroing")
+                raise self._stale_stop(f"no state from {self.port} while zeroing")
             counts = (msg.theta_counts, msg.alpha_counts)
             still = still + 1 if counts == last else 0
             last = counts
@@ -222,9 +326,9 @@ class HwTarget:
         if self.options.zero == "rest":
             self._zero_at_rest()
             self._drop_unread()
-        msg = self._next_state(self.options.stale_periods * self.dt + 0.5)
+        msg = self._next_state(self.stale_s + 0.5)
         if msg is None:
-            raise TargetError(f"no state from {self.port}")
+            raise self._stale_stop(f"no state from {self.port} at the episode's start")
         self._x = self._estimator.reset(self._angles(msg)[None, :])
         self._last_seq = msg.seq
         self._pending = msg
@@ -236,11 +340,11 @@ class HwTarget:
         if self._pending is not None:
             msg, self._pending = self._pending, None
             return self._x
-        msg = self._next_state(self.options.stale_periods * self.dt)
+        msg = self._next_state(self.stale_s)
         if msg is None:
-            raise TargetError(
-                f"no state from {self.port} for {self.options.stale_periods} periods "
-                f"({self.options.stale_periods * self.dt * 1e3:.0f} ms): link or device lost"
+            raise self._stale_stop(
+                f"no state from {self.port} for {self.stale_periods} periods "
+                f"({self.stale_s * 1e3:.0f} ms)"
             )
         self._absorb(msg)
         while self._queue:  # the host fell behind: filter every sample, act on the newest
@@ -318,6 +422,8 @@ class HwTarget:
             "states": self.hw.states,
             "missed_states": self.hw.missed_states,
             "late_states": self.hw.late_states,
+            "behind_states": self.hw.behind_states,
+            "stale_periods": self.stale_periods,
             "commands": self.hw.commands,
             "faults": list(self.hw.faults),
             "rtt_us": percentiles([np.array(self.hw.rtt_us)]),

@@ -21,11 +21,19 @@ padding the shifted window had.
 ``streaming=true`` (DLSTM only): the LSTM state is carried from step to step and each step feeds
 only its new tokens (:meth:`ctrlbox.learned.models.dlstm.DecisionLSTM.stream_step`); ``reset``
 starts every episode from zero state.
+
+Real time: the warm-up at construction times its steps (wall time ``startup_step_us``, compute
+``startup_compute_us``: the CPU time where less). Before a real-time run (``--target hw``,
+``--realtime``) :meth:`LearnedController.fit_period` compares their p99 with the control period:
+a DLSTM left on ``streaming=auto`` whose window step is too slow switches to its streaming step,
+saying so in one line; a step that computes in time but is slowed by a busy machine runs, saying
+so; a step whose compute does not fit is refused, naming the fixes.
 """
 
 from __future__ import annotations
 
 import contextlib
+import time
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -41,6 +49,9 @@ from ctrlbox.controllers.base import (
 from ctrlbox.learned.controller_stream import StreamingStep
 from ctrlbox.tasks import get_task
 
+WARMUP_STEPS = 2  # untimed: a model's first calls pay for its lazy set-up
+TIMED_STEPS = 30  # then timed, for fit_period's p99 (a window DLSTM: ~2 ms each, here)
+
 
 @dataclass(frozen=True)
 class LearnedOptions:
@@ -52,7 +63,10 @@ class LearnedOptions:
         best return in its training dataset).
     runtime : ``torch``, or ``onnx`` (ONNX Runtime, from ``ctrlbox export --onnx``; one call a
         step for the whole batch).
-    onnx_path : the exported model for ``runtime=onnx``; default ``<checkpoint>/policy.onnx``.
+    onnx_path : the exported model for ``runtime=onnx``; default ``<checkpoint>/policy.onnx``,
+        and for a shipped policy ``~/.cache/ctrlbox/onnx/NAME-SHA.onnx``
+        (:func:`ctrlbox.learned.pretrained.onnx_cache_path`; ``ctrlbox export --checkpoint
+        pretrained:NAME --onnx PATH`` writes it), never a file in the installed package.
     threads : torch intra-op threads for this process; 0 leaves torch's setting alone. The
         default 1 gives the steadiest per-step latency: with torch's pool of one thread a core, a
         step waits for the slowest thread, and on a busy machine (2 cores, two trainings) the p99
@@ -151,39 +165,137 @@ class LearnedController(StreamingStep, ControllerBase):
             from pathlib import Path
 
             from ctrlbox.learned.export import OnnxPolicy
+            from ctrlbox.learned.pretrained import PREFIX, onnx_cache_path
 
-            path = opts.onnx_path or str(Path(checkpoint) / "policy.onnx")
+            sha = checkpoint_info(checkpoint)["weights_sha256"]
+            source = checkpoint if self._shipped is None else PREFIX + self._shipped
+            if opts.onnx_path:
+                path = opts.onnx_path
+            elif self._shipped is not None:  # the user's cache: never the installed package
+                path = str(onnx_cache_path(self._shipped, sha))
+            else:
+                path = str(Path(checkpoint) / "policy.onnx")
             if not Path(path).exists():
                 raise ControllerError(
                     f"no ONNX model at {path}: export one with "
-                    f"`ctrlbox export --checkpoint {checkpoint} --onnx {path}`"
+                    f"`ctrlbox export --checkpoint {source} --onnx {path}`"
                 )
             self._onnx = OnnxPolicy(path)
-            if self._onnx.weights_sha256 != checkpoint_info(checkpoint)["weights_sha256"]:
+            if self._onnx.weights_sha256 != sha:
                 raise ControllerError(
-                    f"{path} was exported from other weights than {checkpoint} holds now "
+                    f"{path} was exported from other weights than {source} holds now "
                     f"(trained further?): export it again with "
-                    f"`ctrlbox export --checkpoint {checkpoint} --onnx {path}`"
+                    f"`ctrlbox export --checkpoint {source} --onnx {path} --force`"
                 )
         self.reset(1)
         self._warm_up()
 
     def _warm_up(self) -> None:
-        """Two steps at rest, then a fresh reset: a model's first call pays for its lazy set-up
-        (the window DLSTM's 7.5 ms against 1.9 ms later, measured here), which on a real-time
-        target would miss the first deadline and leave states to catch up on."""
+        """Two steps at rest, then ``TIMED_STEPS`` timed ones (``startup_step_us``, and their
+        compute ``startup_compute_us``), then a fresh reset: a model's first call pays for its
+        lazy set-up (the window DLSTM's 7.5 ms against 1.9 ms later, measured here), which on a
+        real-time target would miss the first deadline and leave states to catch up on."""
         x = np.zeros((1, self.task.state_dim))
-        for _ in range(2):
+        for _ in range(WARMUP_STEPS):
             self(x)
+        self.startup_step_us, self.startup_compute_us = self._time_steps(x, TIMED_STEPS)
         self.reset(1)
+
+    def _time_steps(self, x: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """The wall time and the compute of ``n`` steps on ``x``, µs (the episode is left where
+        they end).
+
+        A step's compute is its wall time, or this process's CPU time over it where that is less:
+        the time a busy machine gave to other processes is not the policy's (on two loaded cores
+        the shipped DLSTM's streaming step took 0.33 ms of CPU at p50, 1.0 ms at p99, against
+        6.3 ms of wall time at p99). With torch on several threads the CPU time adds up, and
+        the wall time counts.
+        """
+        wall, cpu = time.perf_counter_ns, time.process_time_ns
+        walls, computes = np.empty(n), np.empty(n)
+        for i in range(n):
+            w0, c0 = wall(), cpu()
+            self(x)
+            w, c = wall() - w0, cpu() - c0
+            walls[i], computes[i] = w / 1e3, min(w, c) / 1e3
+        return walls, computes
+
+    def _startup_p99_us(self, period_us: float) -> tuple[float, float]:
+        """p99 of the wall time and of the compute of a step at the start: the warm-up's, or
+        where over ``period_us`` the smaller of it and a second measurement's (one stall of a
+        busy machine is not the policy's speed)."""
+        walls, computes = self.startup_step_us, self.startup_compute_us
+        wall, compute = float(np.percentile(walls, 99)), float(np.percentile(computes, 99))
+        if wall > period_us:
+            x = np.zeros((1, self.task.state_dim))
+            walls, computes = self._time_steps(x, TIMED_STEPS)
+            self.reset(1)
+            wall = min(wall, float(np.percentile(walls, 99)))
+            compute = min(compute, float(np.percentile(computes, 99)))
+        return wall, compute
+
+    def fit_period(self, dt: float) -> str | None:
+        """Fit a real-time control period of ``dt`` s, before the run (see the module docstring).
+
+        On the warm-up's p99: a step whose wall time fits returns None. Otherwise a DLSTM left on
+        ``streaming=auto`` switches to its streaming step; a step whose compute fits but whose
+        wall time does not (a busy machine) runs; either returns the line that says so. A step
+        whose compute itself does not fit raises ControllerError naming the fixes.
+        """
+        period_us = dt * 1e6
+        wall, compute = self._startup_p99_us(period_us)
+        if wall <= period_us:
+            return None
+        over = f"over the {dt * 1e3:g} ms period of a real-time run"
+        step = f"{self.name}'s {'streaming' if self.streaming else 'window'} step"
+        took = f"{step} took p99 {wall / 1e3:.1f} ms at the start ({compute / 1e3:.1f} ms "
+        took += f"computing), {over}"
+        fixes = "-o runtime=onnx (ONNX Runtime), -o threads=1 or fewer background jobs"
+        can_stream = (
+            self.kind == "dlstm"
+            and not self.streaming
+            and getattr(self.config, "compat", "paper") != "release"
+        )
+        if can_stream and self.options.streaming is None:  # auto: the fast path, said
+            self.streaming = True
+            self.reset(1)
+            self._warm_up()
+            fast_wall, fast = self._startup_p99_us(period_us)
+            if fast > period_us:
+                raise ControllerError(
+                    f"{took}, and its streaming step computes for p99 {fast / 1e3:.1f} ms: it "
+                    f"would fall behind the rig; try {fixes}"
+                )
+            busy = (
+                f"; the machine is busy (p99 {fast_wall / 1e3:.1f} ms of wall time): expect "
+                "late steps, which the summary counts"
+                if fast_wall > period_us
+                else ""
+            )
+            return (
+                f"note: {took}: running its streaming step instead (p99 {fast / 1e3:.1f} ms "
+                f"computing, as -o streaming=true; -o streaming=false refuses instead){busy}"
+            )
+        if can_stream:
+            fixes = f"-o streaming=true (DLSTM's streaming step), {fixes}"
+        if compute > period_us:
+            raise ControllerError(f"{took}: it would fall behind the rig; try {fixes}")
+        return (
+            f"note: {took}: the machine is busy, expect late steps (the summary counts them); "
+            f"fewer background jobs help, or {fixes.removesuffix(' or fewer background jobs')}"
+        )
 
     def _checkpoint_folder(self, ref: str, task: str | None) -> str:
         """The folder of ``ref``: a path, ``pretrained:NAME``, or (empty) the shipped policy of
         ``task`` for this model, which is said on stderr."""
         from ctrlbox.learned.pretrained import PREFIX, PretrainedError, default_for, resolve
 
+        self._shipped: str | None = None  # NAME of pretrained:NAME
         if not ref:
-            ref = (default_for(task, self.kind) if task else None) or ""
+            try:
+                ref = (default_for(task, self.kind) if task else None) or ""
+            except PretrainedError as exc:  # a damaged index of the shipped set
+                raise ControllerError(str(exc)) from exc
             if not ref:
                 raise ControllerError(
                     f"controller {self.name!r} needs a checkpoint: --checkpoint PATH, or "
@@ -194,9 +306,11 @@ class LearnedController(StreamingStep, ControllerBase):
             err_console.print(f"note: no --checkpoint given: running the shipped {ref}")
         if ref.startswith(PREFIX):
             try:
-                return str(resolve(ref))
+                folder = resolve(ref)  # its files checked against the index's SHA-256
             except PretrainedError as exc:
                 raise ControllerError(str(exc)) from exc
+            self._shipped = ref.removeprefix(PREFIX)
+            return str(folder)
         return ref
 
     def _check_bf16(self, opts: LearnedOptions) -> None:

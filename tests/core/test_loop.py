@@ -222,3 +222,52 @@ def test_a_target_error_stops_the_motor_and_keeps_the_partial_run():
     assert len(result.episodes) == 1
     assert result.episodes[0].steps == 30 and result.episodes[0].terminated
     assert result.summary()["target_stats"] == {"reads": 31}
+
+
+class Sleepy:
+    """A controller made slow on purpose: each step sleeps ``seconds`` (longer than the period)."""
+
+    name = "sleepy"
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds = seconds
+
+    def reset(self, batch_size: int = 1) -> None:
+        pass
+
+    def __call__(self, x: np.ndarray, reward: np.ndarray | None = None) -> np.ndarray:
+        time.sleep(self.seconds)
+        return np.zeros(x.shape[0])
+
+
+def test_a_slow_controller_on_the_real_time_sim_is_counted_and_warned_about():
+    from ctrlbox.loop import overrun_share, overrun_warning
+
+    target = SimTarget(MODEL, DT, TargetConfig())
+    result = run(
+        target, Sleepy(1.5 * DT), get_task("stabilize"), LoopConfig(realtime=True, horizon=25)
+    )
+    assert overrun_share(result) == 1.0
+    warning = overrun_warning(result, Sleepy(0))
+    assert warning.startswith("100.0% of the steps computed longer than the 4 ms period")
+    assert "fewer background jobs" in warning
+    # Unpaced, the share is still counted, but nothing is said: no real time was promised.
+    target = SimTarget(MODEL, DT, TargetConfig())
+    unpaced = run(target, Sleepy(1.5 * DT), get_task("stabilize"), LoopConfig(horizon=10))
+    assert overrun_share(unpaced) == 1.0 and overrun_warning(unpaced) is None
+
+
+def test_fit_realtime_reaches_the_controllers_a_handover_wraps():
+    from ctrlbox.controllers.handover import HandoverSupervisor, TimedHandover
+    from ctrlbox.loop import fit_realtime
+
+    class Measured(Sleepy):
+        """A controller that measured itself: fit_period says what it did."""
+
+        def fit_period(self, dt: float) -> str:
+            return f"fitted {dt * 1e3:g} ms"
+
+    lqr = make_controller("lqr", CTX)
+    wrapped = TimedHandover(HandoverSupervisor(Measured(0), lqr), Measured(0), 10)
+    assert fit_realtime(wrapped, DT) == ["fitted 4 ms", "fitted 4 ms"]
+    assert fit_realtime(lqr, DT) == []

@@ -17,12 +17,11 @@ from clitools import ctrlbox_command
 from ctrlbox.hw import dialect
 from ctrlbox.hw.link import DEVICE_SYSTEM_ID
 
-# The host's stale-state limit for runs that must finish through the Python emulator: 25 periods
-# (100 ms) instead of the default 5 (20 ms). The emulator shares the CPU with its host and the test
-# runner, and on a loaded machine (a CI runner, a training in the background) it stalls for more
-# than 20 ms now and then. Tests about the stale stop itself, and the slow minute at 250 Hz, keep
-# the default; a real rig should too.
-EMULATOR_STALE = ("--target-option", "stale_periods=25")
+# The host's stale-state limit for runs that must finish through the Python emulator: the
+# default (hw/target.py: 50 periods, 200 ms, measured to ride out a loaded machine's stalls; the
+# old 5 periods ended runs here, so these tests passed 25). Tests about the stale stop itself set
+# their own limit.
+EMULATOR_STALE: tuple[str, ...] = ()
 
 # Wall-clock tests: the host, the emulator (or simavr) and pytest run as separate processes at
 # 250 Hz on whatever machine runs the suite. A shared 2-core VM stalls now and then for tens of ms
@@ -31,9 +30,71 @@ EMULATOR_STALE = ("--target-option", "stale_periods=25")
 # (returns, counters, the protocol, the zero command) is wrong on every try when it is wrong. The
 # one-shot minute-long runs at the default stale limit are in the slow suite (make test-slow).
 REALTIME = pytest.mark.flaky(reruns=2, reruns_delay=1)
+SURVIVAL_S = 3.0  # how long a command's children may take to go after it
+
+
+# ---------------------------------------------------------------------------- processes (/proc)
+def _stat(pid: int) -> tuple[str, int, str] | None:
+    """(state, parent pid, start time) of ``pid`` from /proc, None if there is no such process."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = text[text.rindex(")") + 2 :].split()  # after "pid (comm) "
+    return fields[0], int(fields[1]), fields[19]
+
+
+def descendants(pid: int) -> dict[int, str]:
+    """Every descendant of ``pid`` now: {pid: start time}."""
+    parents: dict[int, list[int]] = {}
+    starts: dict[int, str] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit() and (st := _stat(int(entry))) is not None:
+            parents.setdefault(st[1], []).append(int(entry))
+            starts[int(entry)] = st[2]
+    found, todo = {}, list(parents.get(pid, []))
+    while todo:
+        child = todo.pop()
+        found[child] = starts[child]
+        todo += parents.get(child, [])
+    return found
+
+
+def alive(pid: int, start: str) -> bool:
+    st = _stat(pid)
+    return st is not None and st[2] == start and st[0] != "Z"
+
+
+def cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
+def survivors_after(kids: dict[int, str]) -> list[int]:
+    """The processes of ``kids`` still alive after up to ``SURVIVAL_S``."""
+    deadline = time.monotonic() + SURVIVAL_S
+    while True:
+        left = [pid for pid, start in kids.items() if alive(pid, start)]
+        if not left or time.monotonic() > deadline:
+            return left
+        time.sleep(0.05)
 
 
 MAV = dialect.load()  # the generated MAVLink dialect module
+
+
+def firmware_tools_missing() -> str | None:
+    """What is missing to build the firmware and the simavr bench (None: nothing)."""
+    from ctrlbox.hw.commands import FIRMWARE_DIR
+
+    p = subprocess.run(
+        ["make", "-s", "--no-print-directory", "-C", str(FIRMWARE_DIR), "tools-ok"],
+        capture_output=True,
+        text=True,
+    )
+    return None if p.returncode == 0 else (p.stdout + p.stderr).strip() or "make failed"
 
 
 def encode(msgs: list, system_id: int = DEVICE_SYSTEM_ID) -> list[bytes]:

@@ -91,6 +91,7 @@ def test_a_pendulum_that_is_not_at_rest_ends_the_run_with_one_line(emulator):
     assert last_command_disables(emulator)  # the motor is zeroed on this exit path too
 
 
+@REALTIME  # the host must be up within the emulator's 6 s: a loaded machine took longer once
 @pytest.mark.emulator_args(
     "--initial", "hanging", "--alpha-offset", "0.5", "--disconnect-after", "6"
 )

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 from clitools import ctrlbox_command, env_wide
-from hwtools import EMULATOR_STALE, MAV, REALTIME, Rig, encode
+from hwtools import EMULATOR_STALE, MAV, REALTIME, Rig, encode, firmware_tools_missing
 
 from ctrlbox.hw.commands import FIRMWARE_DIR, build_firmware
 from ctrlbox.hw.link import FrameParser, Link, LinkStats
@@ -26,19 +26,10 @@ TICK_BUDGET = 0.25  # the worst tick handler time, as a fraction of the 4 ms per
 BAUD = "1000000"  # the firmware's (exact at 16 MHz); a pseudo-terminal ignores it
 
 
-def _tools_missing() -> str | None:
-    p = subprocess.run(
-        ["make", "-s", "--no-print-directory", "-C", str(FIRMWARE_DIR), "tools-ok"],
-        capture_output=True,
-        text=True,
-    )
-    return None if p.returncode == 0 else (p.stdout + p.stderr).strip() or "make failed"
-
-
 @pytest.fixture(scope="session")
 def firmware_built() -> None:
     """Build the firmware and the bench once (default settings and the 50 ms watchdog)."""
-    missing = _tools_missing()
+    missing = firmware_tools_missing()
     if missing:
         pytest.skip(f"firmware tools not available ({missing}): make -C hw/firmware deps")
     for board, watchdog in (("rig", "250"), ("rig", "50"), ("qube", "250")):
@@ -181,7 +172,7 @@ def assert_rate_held(s: dict, stats: dict, steps: int) -> None:
     # Tick interval on the MCU's clock: the busy pin rises within a few us of the 4 ms grid.
     assert 3990 <= stats["tick_interval_min_us"] <= stats["tick_interval_max_us"] <= 4010
     assert stats["tick_max_cycles"] < TICK_BUDGET * stats["period_cycles"]
-    # The simulation kept pace with the wall clock (the host stops after 5 periods, 20 ms).
+    # The simulation kept pace with the wall clock: no lag of over 5 periods (20 ms).
     assert stats["realtime_lag_max_us"] < 20_000
 
 

@@ -18,6 +18,12 @@
  * The stats file has the bench's counters, the tick handler's time (cycles between the edges of
  * the BUSY pin) and the firmware's own counters, read from its RAM by symbol.
  *
+ * Real time: the simulation is paced to the wall clock, and on a busy machine it falls behind.
+ * While it is over one tick period behind, the bench sets the firmware's fw_behind (in its RAM,
+ * by symbol), so that the states and heartbeats carry FURUTA_STATUS_BEHIND and the host can say
+ * why states came late; it prints one line on stderr at most every WARN_EVERY_S when it fell
+ * behind, and the stats file has the lag (now, worst, how often).
+ *
  * Prints "listening on PTY (link PATH)" on stdout once the rig is ready; on SIGTERM or SIGINT
  * it writes the stats, removes the link and prints a summary on stderr.
  */
@@ -67,6 +73,7 @@
 #define READY_S 0.250
 #define BACKLOG_BYTES 2048      /* unread output beyond this (~0.2 s of states): flushed */
 #define LATE_US 1000            /* the simulation more than this behind the wall clock: late */
+#define WARN_EVERY_S 5.0        /* at most one "behind real time" line on stderr this often */
 
 /* ATmega2560 data-space addresses (datasheet, register summary). */
 #define REG_TCCR4A 0xA0
@@ -125,9 +132,13 @@ static bool busy_level;
 static uint64_t ticks, tick_max_cycles, last_tick_start, interval_min = UINT64_MAX, interval_max;
 static uint64_t tick_hist[4096];  /* handler time in us */
 
-static double lag_max_us;
+static double lag_max_us, lag_now_us;
 static uint64_t late_checks, backlog_flushes;
+static uint64_t behind_checks;    /* looks at the clock that found the simulation a period behind */
+static uint64_t behind_spells;    /* times it fell a period behind (and fw_behind was set) */
+static bool behind;               /* fw_behind's value: from a period behind until within LATE_US */
 static uint32_t counters_addr;    /* fw_counters in data space, 0 if not found */
+static uint32_t behind_addr;      /* fw_behind in data space, 0 if not found */
 static int slave_fd = -1;
 static char link_path[4096];
 
@@ -413,6 +424,10 @@ static void write_stats(const char *path) {
     fprintf(f, "\"period_cycles\": %.0f, ", F_CPU / rate_hz);
     fprintf(f, "\"realtime_lag_max_us\": %.1f, \"realtime_late\": %llu, ", lag_max_us,
             (unsigned long long)late_checks);
+    fprintf(f, "\"realtime_lag_us\": %.1f, \"realtime_behind\": %llu, ", lag_now_us,
+            (unsigned long long)behind_checks);
+    fprintf(f, "\"realtime_behind_spells\": %llu, \"behind_flag\": %d, ",
+            (unsigned long long)behind_spells, behind ? 1 : 0);
     fprintf(f, "\"scheduling\": \"%s\", ", scheduling);
     fprintf(f, "\"backlog_flushes\": %llu, \"rx_commands\": %llu, ",
             (unsigned long long)backlog_flushes, (unsigned long long)rx_commands);
@@ -478,6 +493,17 @@ static void trim_backlog(void) {
 }
 
 /* ------------------------------------------------------------------ main */
+/* The rate-limited line on stderr: the window's count of falls a tick period behind the wall
+ * clock, and the worst lag in it (nothing when it did not fall behind). */
+static void warn_behind(uint64_t spells, double window_s, double worst_us, double period_us) {
+    if (!spells)
+        return;
+    fprintf(stderr,
+            "mcu bench: fell behind real time %llu time(s) in %.1f s, by up to %.1f ms (the tick "
+            "period is %.1f ms): its states reach the host late (CPU busy?)\n",
+            (unsigned long long)spells, window_s, worst_us / 1e3, period_us / 1e3);
+}
+
 static void on_signal(int sig) {
     (void)sig;
     stop_requested = 1;
@@ -578,11 +604,17 @@ int main(int argc, char **argv) {
     avr_load_firmware(avr, &fw);
     avr->frequency = F_CPU;
     avr->sleep = no_sleep;
-    for (uint32_t i = 0; i < fw.symbolcount; i++)
+    for (uint32_t i = 0; i < fw.symbolcount; i++) {
         if (!strcmp(fw.symbol[i]->symbol, "fw_counters"))
             counters_addr = fw.symbol[i]->addr & 0xFFFF; /* data space is at 0x800000 in ELF */
+        if (!strcmp(fw.symbol[i]->symbol, "fw_behind"))
+            behind_addr = fw.symbol[i]->addr & 0xFFFF;
+    }
     if (!counters_addr)
         fprintf(stderr, "bench: no fw_counters in %s: the firmware's counters are not reported\n",
+                elf);
+    if (!behind_addr)
+        fprintf(stderr, "bench: no fw_behind in %s: its states cannot say the bench is behind\n",
                 elf);
 
     /* The UART on a pseudo-terminal; the bench polls nothing, so no sleeping in UCSR0A reads. */
@@ -653,6 +685,9 @@ int main(int argc, char **argv) {
     clock_gettime(CLOCK_MONOTONIC, &t0);
     bool ready = false;
     double next_stats = 1.0, next_trim = 0.0, next_flush = 0.0;
+    double next_warn = 0.0, window_start = 0.0, window_worst_us = 0.0; /* the "behind" line */
+    uint64_t window_spells = 0;
+    const double period_us = 1e6 / rate_hz;
     int state = cpu_Running;
     const char *why = "stopped";
     while (!stop_requested) {
@@ -679,6 +714,30 @@ int main(int argc, char **argv) {
             lag_max_us = lag_us > lag_max_us ? lag_us : lag_max_us;
             late_checks += lag_us > LATE_US;
         }
+        lag_now_us = sim < wall ? (wall - sim) * 1e6 : 0.0;
+        if (ready) { /* fw_behind: set a period behind, cleared once within LATE_US again */
+            bool was = behind;
+            if (lag_now_us > period_us) {
+                behind_checks++;
+                behind = true;
+            } else if (lag_now_us < LATE_US) {
+                behind = false;
+            }
+            if (behind && !was) {
+                behind_spells++;
+                window_spells++;
+            }
+            if (behind_addr)
+                avr->data[behind_addr] = behind;
+            window_worst_us = lag_now_us > window_worst_us ? lag_now_us : window_worst_us;
+            if (wall >= next_warn) { /* windows of WARN_EVERY_S: a line if it fell behind */
+                warn_behind(window_spells, wall - window_start, window_worst_us, period_us);
+                next_warn = wall + WARN_EVERY_S;
+                window_start = wall;
+                window_spells = 0;
+                window_worst_us = 0.0;
+            }
+        }
         if (!ready && sim >= READY_S) {
             restore_stdout(saved);
             if (link_path[0])
@@ -691,6 +750,8 @@ int main(int argc, char **argv) {
             ready = true;
             lag_max_us = 0; /* from here on a host can notice */
             late_checks = 0;
+            window_start = wall;
+            next_warn = wall + WARN_EVERY_S;
         }
         if (sim >= next_trim) {
             trim_backlog();
@@ -709,6 +770,8 @@ int main(int argc, char **argv) {
             break;
         }
     }
+    if (ready) /* the last, unfinished window */
+        warn_behind(window_spells, wall_s(&t0) - window_start, window_worst_us, period_us);
     write_stats(stats_path);
     if (log_file)
         fclose(log_file);
@@ -728,11 +791,13 @@ int main(int argc, char **argv) {
     fprintf(stderr,
             "mcu bench: %.3f s simulated, %llu ticks, tick handler max %.1f us (p99 %.0f us) of "
             "%.0f us, tick interval %.1f..%.1f us, %llu commands received, lag behind real time "
-            "max %.0f us (%llu times over %d us), %llu backlog flushes, scheduling %s\n",
+            "max %.0f us (%llu times over %d us, %llu times over a period), %llu backlog "
+            "flushes, scheduling %s\n",
             now_s(), (unsigned long long)ticks, (double)tick_max_cycles * 1e6 / F_CPU,
             tick_percentile(0.99), 1e6 / rate_hz, ticks > 1 ? interval_min * 1e6 / F_CPU : 0.0,
             interval_max * 1e6 / F_CPU, (unsigned long long)rx_commands, lag_max_us,
-            (unsigned long long)late_checks, LATE_US, (unsigned long long)backlog_flushes,
+            (unsigned long long)late_checks, LATE_US, (unsigned long long)behind_spells,
+            (unsigned long long)backlog_flushes,
             scheduling);
     return state == cpu_Crashed ? 1 : 0;
 }

@@ -22,6 +22,7 @@ _Static_assert(DEVICE_FAULT_OVERCURRENT == FURUTA_FAULT_OVERCURRENT, "device.h i
 #endif
 
 volatile fw_counters_t fw_counters;
+volatile uint8_t fw_behind;
 
 static mavlink_message_t rx_msg, tx_msg;
 static mavlink_status_t rx_status;
@@ -46,6 +47,8 @@ static uint16_t status_flags(const device_t *dev) {
         flags |= FURUTA_STATUS_VOLTAGE_CLAMPED;
     if (dev->fault)
         flags |= FURUTA_STATUS_FAULT;
+    if (dev->behind)
+        flags |= FURUTA_STATUS_BEHIND;
     return flags;
 }
 
@@ -205,6 +208,11 @@ void device_rx_byte(device_t *dev, uint8_t byte) {
 void device_tick(device_t *dev, const device_sample_t *s) {
     const device_config_t *c = dev->cfg;
     uint64_t now = s->time_us;
+    /* Behind real time: a tick came while the previous one was pending (the sample is over a
+     * period old when it leaves), or the bench says its simulation is behind the wall clock. */
+    uint32_t overruns = fw_counters.tick_overruns;
+    dev->behind = fw_behind || overruns != dev->overruns_seen;
+    dev->overruns_seen = overruns;
     if (dev->absent) {
         disable(dev);
         hal_motor(0, false);

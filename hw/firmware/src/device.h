@@ -46,7 +46,15 @@ typedef struct {
     uint64_t last_command_us; /* arrival of the last command */
     uint64_t next_heartbeat_us;
     bool absent;              /* the board's sensors are not there: no handshake, no states */
+    bool behind;              /* this tick's sample is late: FURUTA_STATUS_BEHIND */
+    uint32_t overruns_seen;   /* fw_counters.tick_overruns at the last tick */
 } device_t;
+
+/* Nonzero while the device runs behind real time as seen from outside: never written by the
+ * firmware itself (0 on a chip); the simulated bench (sim/bench.c) writes it by its symbol while
+ * the simulation runs over a period behind the wall clock. With a tick overrun it sets
+ * FURUTA_STATUS_BEHIND in the states and heartbeats. */
+extern volatile uint8_t fw_behind;
 
 void device_init(device_t *dev, const device_config_t *cfg);
 /* One byte from the host; a complete frame is acted on at once. */

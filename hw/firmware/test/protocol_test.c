@@ -288,6 +288,32 @@ static int selftest(void) {
     tick(&dev);
     CHECK(motor_enabled);
 
+    /* Behind real time: a tick overrun, or the bench's flag, marks that tick's state (and
+     * only while it lasts). */
+    n_sent = 0;
+    now_us += 4000;
+    tick(&dev);
+    m = find(MAVLINK_MSG_ID_FURUTA_STATE);
+    CHECK(m && !(mavlink_msg_furuta_state_get_status(m) & FURUTA_STATUS_BEHIND));
+    fw_counters.tick_overruns++;
+    n_sent = 0;
+    now_us += 4000;
+    tick(&dev);
+    m = find(MAVLINK_MSG_ID_FURUTA_STATE);
+    CHECK(m && (mavlink_msg_furuta_state_get_status(m) & FURUTA_STATUS_BEHIND));
+    n_sent = 0;
+    now_us += 4000;
+    tick(&dev);
+    m = find(MAVLINK_MSG_ID_FURUTA_STATE);
+    CHECK(m && !(mavlink_msg_furuta_state_get_status(m) & FURUTA_STATUS_BEHIND));
+    fw_behind = 1;
+    n_sent = 0;
+    now_us += 4000;
+    tick(&dev);
+    m = find(MAVLINK_MSG_ID_FURUTA_STATE);
+    CHECK(m && (mavlink_msg_furuta_state_get_status(m) & FURUTA_STATUS_BEHIND));
+    fw_behind = 0;
+
     /* Absent sensors (no Qube on the SPI): no handshake, no states, the motor off. */
     device_set_absent(&dev, true);
     n_sent = 0;
