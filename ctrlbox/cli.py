@@ -22,6 +22,7 @@ from ctrlbox.cli_output import (
     progress_bar,
 )
 from ctrlbox.cli_replay import REPLAYER_GROUP, controllers, replay  # listing, replay
+from ctrlbox.doctor import doctor, version_line
 
 app = typer.Typer(
     name="ctrlbox",
@@ -33,6 +34,27 @@ app = typer.Typer(
     # layout keeps every name whole and wraps the help text instead.
     rich_markup_mode=None,
 )
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        print(version_line())
+        raise typer.Exit()
+
+
+@app.callback()
+def _top(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version",
+            callback=_print_version,
+            is_eager=True,
+            help="Print the versions of ctrlbox, python, torch and rerun-sdk, and exit.",
+        ),
+    ] = False,
+) -> None:
+    pass
 
 
 @app.command()
@@ -137,7 +159,7 @@ def run(
     """
     from ctrlbox.controllers.base import ControlContext, ControllerError
     from ctrlbox.controllers.handover import HandoverOptions, HandoverSupervisor
-    from ctrlbox.loop import LoopConfig, check_size
+    from ctrlbox.loop import LoopConfig, check_size, fit_realtime, overrun_share, overrun_warning
     from ctrlbox.loop import run as run_loop
     from ctrlbox.model import FurutaModel, FurutaParams
     from ctrlbox.registry import make_controller, target_class
@@ -221,6 +243,9 @@ def run(
         # do): the core knows none of them.
         target_options = parse_kv(target_option, "--target-option")
         tgt_cls = target_class(target)
+        if realtime or getattr(tgt_cls, "paced", False):  # too slow for the period: now, not late
+            for note in fit_realtime(ctrl, task_spec.dt):
+                err_console.print(note, highlight=False, soft_wrap=True)
         tgt = tgt_cls(
             plant,
             task_spec.dt,
@@ -275,8 +300,12 @@ def run(
     finally:
         tgt.close()
     summary = result.summary()
+    summary["compute_over_period"] = overrun_share(result)
     # The summary first: whatever happens to the recording, the run's numbers are not lost.
     print_summary(summary, err_console if json_out else make_console())
+    slow = overrun_warning(result, ctrl)
+    if slow:
+        err_console.print(f"[yellow]warning:[/] {slow}", soft_wrap=True)
     if json_out:
         sys.stdout.write(json.dumps(summary) + "\n")
         sys.stdout.flush()
@@ -353,6 +382,7 @@ def evaluate(
 
 app.command()(controllers)
 app.command()(replay)
+app.command()(doctor)
 
 
 COMMAND_GROUP = "ctrlbox.commands"
@@ -421,7 +451,7 @@ def main() -> None:
     except click.ClickException as exc:
         print(f"error: {' '.join(exc.format_message().split())}", file=sys.stderr)
         sys.exit(exc.exit_code)
-    except click.Abort:  # Ctrl-C at a prompt
+    except typer.Abort:  # Ctrl-C outside a command's own handler, or at a prompt
         print("error: interrupted", file=sys.stderr)
         sys.exit(130)
     sys.exit(status if isinstance(status, int) else 0)

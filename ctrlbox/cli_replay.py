@@ -53,10 +53,17 @@ def replay(
         Path | None,
         typer.Option(help="Render the laid-out recording headless to this .png (needs Vulkan)."),
     ] = None,
+    plot: Annotated[
+        Path | None,
+        typer.Option(
+            help="Draw the state, the input and the α phase portrait to this .png with "
+            "matplotlib (no GPU or Vulkan needed)."
+        ),
+    ] = None,
 ) -> None:
     """Open a recording, or a hardware run's MAVLink log, in the Rerun viewer.
 
-    Without a display: --web, --save PATH.rrd or --screenshot PATH.png.
+    Without a display: --web, --save PATH.rrd, --screenshot PATH.png or --plot PATH.png.
     Example: ctrlbox replay swingup.rrd   (or: ctrlbox replay ctrlbox-20261213-120000.tlog)
     """
     from importlib.metadata import entry_points
@@ -68,12 +75,15 @@ def replay(
     replayers = {ep.name: ep for ep in entry_points(group=REPLAYER_GROUP)}
     if path.suffix != ".rrd" and path.suffix not in replayers:
         fail(f"cannot replay {path.name}: known formats are .rrd, {', '.join(replayers)}")
-    if sum((web, save is not None, screenshot is not None)) > 1:
-        fail("choose one of --web, --save and --screenshot")
+    if sum((web, save is not None, screenshot is not None, plot is not None)) > 1:
+        fail("choose one of --web, --save, --screenshot and --plot")
     if save is not None and save.suffix != ".rrd":
         fail(f"--save needs a .rrd path, got {save}")
     if screenshot is not None and screenshot.suffix != ".png":
         fail(f"--screenshot needs a .png path, got {screenshot}")
+    if plot is not None:
+        _plot(path, plot)
+        return
     opener = open_replay if path.suffix == ".rrd" else replayers[path.suffix].load()
     how = {k: v for k, v in (("save", save), ("screenshot", screenshot)) if v is not None}
     try:
@@ -85,3 +95,25 @@ def replay(
     for what, where in (("recording", save), ("screenshot", screenshot)):
         if where is not None:
             err_console.print(f"{what} saved to {where}")
+
+
+def _plot(path: Path, out: Path) -> None:
+    """``replay --plot``: the recording as a matplotlib figure (ctrlbox.recording.plot)."""
+    from ctrlbox.recording import ReplayError, check_recording
+    from ctrlbox.recording.plot import plot_recording
+
+    if out.suffix != ".png":
+        fail(f"--plot needs a .png path, got {out}")
+    if path.suffix != ".rrd":
+        fail(
+            f"--plot reads .rrd recordings, not {path.suffix}: convert first with "
+            f"`ctrlbox replay {path} --save {path.with_suffix('.rrd')}`"
+        )
+    try:
+        check_recording(path)
+        plot_recording(path, out)
+    except (ValueError, FileNotFoundError) as exc:
+        fail(str(exc))
+    except (ReplayError, OSError) as exc:
+        fail(str(exc), code=1)
+    err_console.print(f"plot saved to {out}")

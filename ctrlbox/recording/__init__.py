@@ -35,14 +35,23 @@ Rerun is imported inside the functions, so ``import ctrlbox`` does not pay for i
 here is rerun-sdk 0.41's; a viewer reads only recordings of its own minor version.
 """
 
-from ctrlbox.recording.layout import blueprint, phase_rate_scale
+from ctrlbox.recording.layout import (
+    blueprint,
+    input_axis_range,
+    phase_rate_scale,
+    reward_axis_range,
+)
+from ctrlbox.recording.plot import plot_recording
 from ctrlbox.recording.reader import (
     ReplayError,
     check_recording,
     read_chunks,
     read_component,
+    read_scalar_rows,
     read_scalars,
+    read_summary,
     read_text_log,
+    render_screenshot,
     replay,
 )
 from ctrlbox.recording.writer import (
@@ -60,12 +69,18 @@ __all__ = [
     "ReplayError",
     "blueprint",
     "check_recording",
+    "input_axis_range",
     "phase_rate_scale",
+    "plot_recording",
     "read_chunks",
     "read_component",
+    "read_scalar_rows",
     "read_scalars",
+    "read_summary",
     "read_text_log",
+    "render_screenshot",
     "replay",
+    "reward_axis_range",
     "viewer_executable",
     "wrap_upright",
 ]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import warnings
@@ -90,6 +91,60 @@ def read_scalars(path: str | Path, entity: str) -> tuple[np.ndarray, np.ndarray]
     return steps, pc.list_flatten(rows).to_numpy(zero_copy_only=False).astype(np.float64)
 
 
+def read_scalar_rows(path: str | Path, entity: str) -> dict[str, np.ndarray]:
+    """The Scalars at ``entity`` with their three timelines, sorted by step: a dict of ``step``
+    (int64), ``time`` (float64 seconds within the episode), ``episode`` (int64) and ``value``
+    (float64, as logged). ValueError as :func:`read_scalars`."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    chunks = read_chunks(path, content=entity, has_timeline="step", components="Scalars:scalars")
+    if not chunks:
+        raise ValueError(f"{path} has no Scalars:scalars at {entity} on the step timeline")
+    batches = [c.to_record_batch() for c in chunks]
+    for name in ("time", "episode"):
+        if any(name not in b.schema.names for b in batches):
+            raise ValueError(f"{path}: {entity} is not on the {name} timeline")
+
+    def column(name: str) -> np.ndarray:
+        arrays = [b.column(name) for b in batches]
+        if name == "time":  # duration[ns]
+            arrays = [a.cast(pa.int64()) for a in arrays]
+        return np.concatenate([a.to_numpy(zero_copy_only=False) for a in arrays])
+
+    rows = pa.concat_arrays([b.column("Scalars:scalars") for b in batches])
+    lengths = pc.list_value_length(rows).to_numpy(zero_copy_only=False)
+    if np.any(lengths != 1):
+        raise ValueError(f"{entity}: expected one scalar per row, got {sorted(set(lengths))}")
+    steps = column("step")
+    order = np.argsort(steps, kind="stable")
+    values = pc.list_flatten(rows).to_numpy(zero_copy_only=False).astype(np.float64)
+    return {
+        "step": steps[order].astype(np.int64),
+        "time": column("time")[order].astype(np.float64) * 1e-9,
+        "episode": column("episode")[order].astype(np.int64),
+        "value": values[order],
+    }
+
+
+def read_summary(path: str | Path) -> dict[str, str]:
+    """The run summary at ``/summary`` (the markdown table :meth:`Recorder.log_summary` wrote) as
+    key -> value text; empty when the recording has none."""
+    chunks = read_chunks(path, content="/summary", components="TextDocument:text")
+    texts = [
+        t
+        for c in chunks
+        for row in c.to_record_batch().column("TextDocument:text").to_pylist()
+        for t in (row or [])
+    ]
+    out: dict[str, str] = {}
+    for line in (texts[-1] if texts else "").splitlines()[2:]:  # after the header and its rule
+        cells = [c.strip().replace("\\|", "|") for c in line.strip().strip("|").split(" | ")]
+        if len(cells) == 2:
+            out[cells[0]] = cells[1]
+    return out
+
+
 def read_text_log(path: str | Path, entity: str = "/handover/switch") -> list[tuple[int, str]]:
     """(step, text) of every TextLog row at ``entity``, sorted by step."""
     steps, rows = read_component(path, entity, "TextLog:text")
@@ -99,6 +154,12 @@ def read_text_log(path: str | Path, entity: str = "/handover/switch") -> list[tu
 # ---------------------------------------------------------------------- replay
 SCREENSHOT_SIZE = "1600x900"  # logical points: room for the blueprint's nine panels
 SCREENSHOT_TIMEOUT_S = 180.0
+SCREENSHOT_MAX_FRAMES = 20  # screenshots taken until two in a row are the same ...
+SCREENSHOT_SETTLE_S = 6.0  # ... and the viewer's start-up notices (~5 s) have gone
+VULKAN_HINT = (
+    " (a Vulkan driver is needed: e.g. Debian's mesa-vulkan-drivers and libvulkan1; without one,"
+    " --plot PATH.png draws the recording with matplotlib)"
+)
 
 
 class ReplayError(RuntimeError):
@@ -115,8 +176,168 @@ def has_display() -> bool:
 NO_DISPLAY = (
     "no display here (DISPLAY and WAYLAND_DISPLAY are unset), so the native viewer cannot open: "
     "use --web (the web viewer on 127.0.0.1; from another machine through `ssh -L`), "
-    "--save PATH.rrd (a recording to open elsewhere), or --screenshot PATH.png (a picture of it)"
+    "--save PATH.rrd (a recording to open elsewhere), --screenshot PATH.png (a picture of it), "
+    "or --plot PATH.png (a matplotlib figure of it, no GPU needed)"
 )
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind((LOOPBACK, 0))
+        return int(sock.getsockname()[1])
+
+
+def writable_output(out: str | Path) -> Path:
+    """``out`` as a Path once its folder exists (made if need be); ReplayError saying why not."""
+    out = Path(out)
+    parent = out.parent
+    for folder in (parent, *parent.parents):
+        if folder.exists():
+            if not folder.is_dir():
+                raise ReplayError(f"cannot write {out}: {folder} is a file, not a folder")
+            break
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ReplayError(f"cannot write {out}: {exc.strerror or exc}") from None
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ReplayError(f"cannot write {out}: {parent} is not writable (choose another folder)")
+    return out
+
+
+def _viewer_message(log: Any) -> str:
+    """The telling line of a viewer's stderr: its panic's message, else its last line."""
+    log.seek(0)
+    lines = [line.strip() for line in log.read().splitlines() if line.strip()]
+    for line in lines:
+        if "panicked at" in line:
+            return line.split("panicked at", 1)[1].strip(" :'")
+    return lines[-1] if lines else "no message"
+
+
+def render_screenshot(
+    path: str | Path, out: str | Path, timeout: float = SCREENSHOT_TIMEOUT_S
+) -> int:
+    """Render the laid-out recording ``path`` headless to the PNG ``out``, the time cursor on its
+    last step; return the step the viewer reports its cursor at.
+
+    The headless viewer (Vulkan; Mesa's software driver is enough) is driven over its control
+    API (``rerun.experimental.ViewerClient``) rather than with ``--screenshot-to``, which shoots
+    after a fixed number of frames: on a busy machine that was before the data had arrived (empty
+    plots at ±1, the cursor near the start). Here the viewer loads the file, the cursor is put on
+    the last step and paused, and screenshots are taken until two in a row are the same (the
+    plots have settled on their ranges) and ``SCREENSHOT_SETTLE_S`` have passed since the viewer
+    started (its notices, which cover the top right corner, have gone), at most
+    ``SCREENSHOT_MAX_FRAMES``. ``out`` is written atomically. Raises :class:`ReplayError` when it
+    cannot render or write.
+    """
+    import subprocess
+    import tempfile
+    import time
+
+    from rerun.experimental import ViewerClient
+
+    from ctrlbox.atomic import write_bytes
+    from ctrlbox.children import die_with_parent  # the viewer dies with replay, even of SIGKILL
+
+    out = writable_output(out)
+    port = _free_port()
+    command = [viewer_executable(), str(path), "--bind", LOOPBACK, "--port", str(port)]
+    command += ["--headless", "--renderer", "vulkan", "--window-size", SCREENSHOT_SIZE]
+    command += ["--hide-welcome-screen"]
+    api_errors = (ConnectionError, RuntimeError, OSError)
+    started = time.monotonic()
+    deadline = started + timeout
+    with (
+        tempfile.TemporaryDirectory(prefix="ctrlbox-shot-") as tmp,
+        tempfile.TemporaryFile("w+") as log,
+    ):
+        viewer = subprocess.Popen(
+            command,
+            stdout=subprocess.DEVNULL,
+            stderr=log,
+            stdin=subprocess.DEVNULL,
+            env={**os.environ, "NO_COLOR": "1"},
+            preexec_fn=die_with_parent(),
+        )
+
+        def failed(exc: Exception | None = None) -> ReplayError:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                viewer.wait(timeout=5)  # a viewer that crashed: its last words, its status
+            why = _viewer_message(log)
+            if viewer.poll() is not None:
+                what = f"it exited with status {viewer.returncode}: {why}{VULKAN_HINT}"
+            else:
+                what = f"its control API failed ({exc}): {why}"
+            return ReplayError(f"the headless viewer could not render {path}: {what}")
+
+        def wait(what: str) -> None:
+            if viewer.poll() is not None:
+                raise failed()
+            if time.monotonic() > deadline:
+                raise ReplayError(
+                    f"the headless viewer took over {timeout:g} s to render {path} ({what})"
+                )
+            time.sleep(0.1)
+
+        try:
+            client = None
+            while client is None:
+                try:
+                    client = ViewerClient(f"rerun+http://{LOOPBACK}:{port}/proxy")
+                except api_errors:
+                    wait("starting")
+            while True:  # loaded: nothing loading, and the recording has its step timeline
+                try:
+                    state = client.get_state()
+                except api_errors as exc:
+                    raise failed(exc) from None
+                ends = [
+                    t.end
+                    for r in state.recordings
+                    for t in r.timelines
+                    if t.name == "step" and t.end is not None
+                ]
+                if ends and not state.loading:
+                    break
+                wait("loading")
+            last = max(ends)
+            previous = image = None
+            try:
+                client.set_time("step", sequence=last, play_state="paused")
+                for frame in range(SCREENSHOT_MAX_FRAMES):
+                    shot = Path(tmp) / f"frame{frame}.png"
+                    client.save_screenshot(str(shot))
+                    image = shot.read_bytes()
+                    now = time.monotonic()
+                    if (image == previous and now - started >= SCREENSHOT_SETTLE_S) or (
+                        now > deadline
+                    ):
+                        break
+                    previous = image
+                    time.sleep(0.5)
+                cursor = [
+                    r.current_time
+                    for r in client.get_state().recordings
+                    if r.current_timeline == "step" and r.current_time is not None
+                ]
+            except api_errors as exc:
+                raise failed(exc) from None
+        finally:
+            if viewer.poll() is None:
+                viewer.terminate()
+                try:
+                    viewer.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    viewer.kill()
+                    viewer.wait()
+    try:
+        write_bytes(out, image)
+    except OSError as exc:
+        raise ReplayError(f"cannot write {out}: {exc.strerror or exc}") from None
+    return int(cursor[0]) if cursor else last
 
 
 def replay(
@@ -134,7 +355,8 @@ def replay(
     save : copy the recording there (atomically) instead of opening a viewer; a replayer of
         another format (``.tlog``) converts into ``path`` first, so this saves the conversion.
     screenshot : render the laid-out recording headless (Vulkan; Mesa's software driver is
-        enough) to this ``.png`` and return.
+        enough) to this ``.png``, the time cursor on the last step (:func:`render_screenshot`),
+        and return.
 
     Without any of them the native viewer opens (its gRPC server bound to 127.0.0.1) and this
     blocks until it is closed. Raises ValueError for a missing or unreadable file,
@@ -143,38 +365,23 @@ def replay(
     import subprocess
 
     from ctrlbox.atomic import write_bytes
+    from ctrlbox.children import die_with_parent  # the viewer dies with replay, even of SIGKILL
 
     check_recording(path)
     if save is not None:
         write_bytes(save, Path(path).read_bytes())
         return
+    if screenshot is not None:
+        render_screenshot(path, screenshot)
+        return
     # The native viewer hosts a gRPC server, by default on 0.0.0.0:9876: keep it on loopback, and
     # on a free port when another viewer holds 9876.
     command = [viewer_executable(), str(path), "--bind", LOOPBACK, "--port", "auto"]
-    if screenshot is not None:
-        screenshot = Path(screenshot)
-        screenshot.parent.mkdir(parents=True, exist_ok=True)
-        command += ["--headless", "--renderer", "vulkan", "--window-size", SCREENSHOT_SIZE]
-        command += ["--screenshot-to", str(screenshot)]
-        screenshot.unlink(missing_ok=True)
-        try:
-            done = subprocess.run(
-                command, capture_output=True, text=True, timeout=SCREENSHOT_TIMEOUT_S, check=False
-            )
-        except subprocess.TimeoutExpired:
-            raise ReplayError(
-                f"the headless viewer took over {SCREENSHOT_TIMEOUT_S:g} s to render {path}"
-            ) from None
-        if done.returncode != 0 or not screenshot.is_file():
-            last = (done.stderr.strip().splitlines() or ["no message"])[-1]
-            hint = " (a Vulkan driver is needed: e.g. Debian's mesa-vulkan-drivers and libvulkan1)"
-            raise ReplayError(f"the headless viewer could not render {path}: {last}{hint}")
-        return
     if web:
         command += ["--web-viewer"]
     elif not has_display():
         raise ReplayError(NO_DISPLAY)
-    viewer = subprocess.Popen(command)
+    viewer = subprocess.Popen(command, preexec_fn=die_with_parent())
     try:
         code = viewer.wait()
     except KeyboardInterrupt:  # the viewer got the terminal's Ctrl-C too

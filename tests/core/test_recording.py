@@ -253,8 +253,10 @@ def test_replay_runs_the_bundled_viewer_on_loopback(monkeypatch, rrd):
     calls = []
 
     class FakeViewer:
-        def __init__(self, command):
+        def __init__(self, command, **options):
             calls.append(command)
+            # the viewer dies with the command (its preexec asks for the parent-death signal)
+            assert callable(options.get("preexec_fn")), options
 
         def wait(self, timeout=None):
             return 0
