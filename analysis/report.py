@@ -15,7 +15,8 @@ import time
 from pathlib import Path
 
 from ctrlbox.analysis import figures
-from ctrlbox.analysis.report_conclusion import FAILS, HOLDS, conclusion
+from ctrlbox.analysis.report_claims import answer_section, claims_table
+from ctrlbox.analysis.report_conclusion import FAILS, HOLDS, budget_phrase, conclusion
 from ctrlbox.analysis.report_inputs import LATENCY_FILE, Inputs, read_inputs
 from ctrlbox.analysis.report_tables import (
     _groups,
@@ -31,11 +32,13 @@ from ctrlbox.analysis.report_tables import (
 )
 from ctrlbox.analysis.results_table import (
     BF16_MARK,
+    DIRTY_MARK,
     MISSING,
     MODEL_NAMES,
     TASK_NAMES,
     action_noise,
     group_cells,
+    is_dirty,
 )
 from ctrlbox.learned.train import DEFAULT_PRECISION
 
@@ -162,6 +165,35 @@ def _latency_missing(inp: Inputs) -> str:
     return f"no `{path}` yet (`make bench-save`)"
 
 
+def _provenance_section(inp: Inputs) -> list[str]:
+    """The code every result was made from, in full (a ``+dirty`` suffix kept), and the cells made
+    from uncommitted code (``+dirty`` or ``allow_dirty: true``), marked DIRTY_MARK in the tables."""
+    by_commit: dict[str, int] = {}
+    for r in inp.results.values():
+        commit = str(r["code"]["git_commit"])
+        by_commit[commit] = by_commit.get(commit, 0) + 1
+    dirty = sorted(cell_id for cell_id, r in inp.results.items() if is_dirty(r))
+    lines = ["## Provenance", ""]
+    if not by_commit:
+        return [*lines, "No results yet.", ""]
+    lines.append("Code of the results shown (full commit: cells):")
+    lines.append("")
+    lines += [f"- `{c}`: {n}" for c, n in sorted(by_commit.items())]
+    lines.append("")
+    if dirty:
+        lines.append(
+            f"{DIRTY_MARK.strip()} {len(dirty)} of {len(inp.results)} results were made from code "
+            "with uncommitted changes (their commit ends in `+dirty`, or they record "
+            "`allow_dirty: true`): what they ran is not exactly any commit. They are marked"
+            f"{DIRTY_MARK} in the tables:"
+        )
+        lines.append("")
+        lines.append(", ".join(f"`{c}`" for c in dirty))
+    else:
+        lines.append("Every result shown was made from committed code.")
+    return [*lines, ""]
+
+
 def build_report(inp: Inputs, out: Path) -> Path:
     """Write ``OUT/REPORT.md`` and its figures; return the report's path."""
     from ctrlbox.atomic import write_bytes
@@ -169,7 +201,8 @@ def build_report(inp: Inputs, out: Path) -> Path:
     exp = inp.experiment
     budget = exp.budget(inp.budget)
     made = make_figures(inp, out)
-    commits = sorted({r["code"]["git_commit"][:12] for r in inp.results.values()})
+    commits = sorted({str(r["code"]["git_commit"]) for r in inp.results.values()})
+    n_dirty = sum(is_dirty(r) for r in inp.results.values())
     cpu_h = sum(r.get("train_cpu_seconds", 0.0) for r in inp.results.values()) / 3600
     seeds = sorted({c.seed for c in exp.cells})
     n_bf16 = sum(r.get("precision") == "bf16" for r in inp.results.values())
@@ -201,7 +234,8 @@ def build_report(inp: Inputs, out: Path) -> Path:
         f"- Seeds {', '.join(map(str, seeds))}; per seed the mean ± std over the evaluation "
         "episodes, over seeds the mean with a 95 % Student-t interval.",
         f"- Training CPU time of the cells present: {cpu_h:.1f} h; code: "
-        f"{', '.join(commits) if commits else '—'}.",
+        f"{len(commits)} commits (in full under Provenance below), {n_dirty} cells from "
+        f"uncommitted code, marked{DIRTY_MARK}.",
         "- `compat = release` is the released code's two defects (DLSTM recurring across the "
         "batch; DT's actions capped at ±1 V); `paper` is the models as the paper describes them.",
         "- Paper values: `analysis/paper_values.toml` (with where each stands in the paper); "
@@ -330,10 +364,29 @@ def build_report(inp: Inputs, out: Path) -> Path:
         "",
         streaming_table(inp),
         "",
+        "## Answer",
+        "",
+        "Does the transformer matter, does DT's timestep embedding, does the data, does the "
+        f"budget: one answer an environment and one overall, {budget_phrase(inp)}, each by the "
+        "rules of `analysis/report_claims.py` (per seed: a seed holds at ≥ "
+        f"{HOLDS}, falls below {FAILS}; two models compared over seeds by Welch's t-test, "
+        "*not significant* where p ≥ 0.05; effects paired seed against seed):",
+        "",
+        *[f"- {s}" for s in answer_section(inp)],
+        "",
+        "## The paper's claims",
+        "",
+        f"Each verdict by a stated rule over the cells present, {budget_phrase(inp)} (not the "
+        "paper's budget): *reproduced*, *not reproduced*, *reproduced only under stated "
+        "conditions*, or *not measured*.",
+        "",
+        claims_table(inp),
+        "",
         "## Conclusion",
         "",
         *[f"- {s}" for s in conclusion(inp)],
         "",
+        *_provenance_section(inp),
     ]
     text = "\n".join(lines)
     return write_bytes(out / "REPORT.md", text.encode())

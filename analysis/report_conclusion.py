@@ -16,18 +16,37 @@ from ctrlbox.analysis.results_table import (
     paper_number,
     paper_value,
 )
+from ctrlbox.analysis.stats import (
+    FAILS,
+    HOLDS,
+    ahead,
+    paired,
+    seed_state,
+    seed_text,
+    welch,
+)
 
-HOLDS = 5.5  # a stabilization return that holds the pendulum upright (of 6.0)
-FAILS = 3.0  # below this a stabilization run has fallen in most episodes
+__all__ = ["FAILS", "HOLDS", "budget_phrase", "conclusion", "earlier_answer_sigmas"]
+
+
+def budget_phrase(inp: Inputs) -> str:
+    """``at the `cpu` budget, 6,000 steps``: named in every answer sentence."""
+    b = inp.experiment.budget(inp.budget)
+    return f"at the `{b.name}` budget, {b.steps:,} steps"
+
+
+def _seed_dict(g: Group | None) -> dict[int, float]:
+    return {s: float(r["mean"]) for s, r in sorted(g.results.items())} if g is not None else {}
 
 
 def _mean(g: Group | None) -> float | None:
     return float(np.mean(g.means)) if g is not None and g.means else None
 
 
-def _seeds_at_zero(groups: dict, key0: str) -> list[str]:
-    """How many seeds of DT and DLSTM hold on the noise-free data: a mean over three seeds between
-    the two rules says less than the seeds themselves."""
+def _seeds_at_zero(inp: Inputs, groups: dict, key0: str) -> list[str]:
+    """How many seeds of DT and DLSTM hold on the noise-free data, and whether the two differ
+    (Welch's test over seeds): a mean over three seeds between the two rules says less than the
+    seeds themselves."""
     held, text = {}, []
     for model in ("dt", "dlstm"):
         g = groups.get((key0, model, (), "paper"))
@@ -38,62 +57,94 @@ def _seeds_at_zero(groups: dict, key0: str) -> list[str]:
         text.append(
             f"{MODEL_NAMES[model]} in {n_held} of {n} ({', '.join(f'{m:.3f}' for m in means)})"
         )
-    out = [f"Per seed at σ = 0 (rule: a seed holds at ≥ {HOLDS}): " + "; ".join(text) + "."]
+    out = [
+        f"Per seed at σ = 0, {budget_phrase(inp)} (rule: a seed holds at ≥ {HOLDS}): "
+        + "; ".join(text)
+        + "."
+    ]
     (dt_held, _, dt_means), (dl_held, _, dl_means) = held["dt"], held["dlstm"]
     if dt_held == 0 and max(dt_means) < FAILS and dl_held > 0:
+        w = welch(dl_means, dt_means)
+        shown = (
+            f"the direction of the paper's result holds ({w.text()})"
+            if w.significant
+            else f"the direction of the paper's result is suggested, not shown ({w.text()}: with "
+            f"{len(dl_means)} and {len(dt_means)} seeds DLSTM's spread covers the difference)"
+        )
         out.append(
             f"DT falls on every seed (best {max(dt_means):.3f}) where DLSTM holds on "
-            f"{dl_held}: on the noise-free data, at this budget, the direction of the paper's "
-            f"result holds. Its size does not: DLSTM's seeds spread from {min(dl_means):.3f} to "
+            f"{dl_held}: on the noise-free data, {budget_phrase(inp)}, {shown}. Its size does "
+            f"not match the paper's: DLSTM's seeds spread from {min(dl_means):.3f} to "
             f"{max(dl_means):.3f}: whether DLSTM holds on these data is a matter of the seed."
         )
     return out
 
 
-def _cap_statements(inp: Inputs, sigmas, paper, release, key0: str) -> list[str]:
-    """How much the released DT's ±1 V cap moves its return, against the paper's DT gap."""
+def _cap_statements(inp: Inputs, sigmas, by_sigma, key0: str) -> list[str]:
+    """How much the released DT's ±1 V cap moves its return, seed against seed (release sN against
+    paper sN), against the paper's DT gap; within seed noise where Welch's test of the release
+    seeds against the paper seeds is not significant."""
     beyond = inp.datasets.get(key0, {}).get("fraction_beyond_1V")
-    if beyond is None:
-        return []
-    text = (
-        f"The ±1 V cap of the released DT: the noise-free expert commands beyond ±1 V in "
-        f"{100 * beyond:.1f} % of its steps"
+    groups = group_cells(
+        [c for c in inp.experiment.cells if c.dataset in by_sigma.values() and not c.model_options],
+        inp.results,
     )
-    points = [
-        (s, release["dt"][i], float(np.mean(paper["dt"][i])))
-        for i, s in enumerate(sigmas)
-        if release["dt"][i] is not None and paper["dt"][i]
-    ]
-    if points:
-        text += "; DT with the cap against without: " + ", ".join(
-            f"σ = {s:g}: {r:.3f} vs {p:.3f}" for s, r, p in points
+    text = f"The ±1 V cap of the released DT, {budget_phrase(inp)}: " + (
+        f"the noise-free expert commands beyond ±1 V in {100 * beyond:.1f} % of its steps"
+        if beyond is not None
+        else "the share of the expert's commands beyond ±1 V is missing (no dataset statistics)"
+    )
+    effects = {}
+    for s in sigmas:
+        rel = _seed_dict(groups.get((by_sigma[s], "dt", (), "release")))
+        pap = _seed_dict(groups.get((by_sigma[s], "dt", (), "paper")))
+        d = paired(rel, pap)
+        if d is not None:
+            effects[s] = (d, rel, pap)
+    if beyond is None and not effects:
+        return []
+    if effects:
+        text += "; DT with the cap minus without, seed against seed: " + ", ".join(
+            f"σ = {s:g}: {d.text()}" for s, (d, _, _) in effects.items()
         )
-    zero = [(r, p) for s, r, p in points if s == 0.0]
-    if zero:
-        capped, free = zero[0]
+    if 0.0 in effects:
+        d, rel, pap = effects[0.0]
+        w = welch(list(rel.values()), list(pap.values()))
+        if w.p is not None:
+            text += (
+                f". At σ = 0, {len(rel)} release seeds against {len(pap)} without the cap: "
+                f"{w.text()}"
+                + (
+                    f": the cap's effect is within seed noise (DT's seeds without the cap spread "
+                    f"from {min(pap.values()):.3f} to {max(pap.values()):.3f})"
+                    if not w.significant
+                    else ""
+                )
+            )
         p_dt = paper_number(inp.paper, "expert", "stabilize", "dt")
         p_dlstm = paper_number(inp.paper, "expert", "stabilize", "dlstm")
         if p_dt is not None and p_dlstm is not None and p_dlstm > p_dt:
             gap = p_dlstm - p_dt
             text += (
-                f". At σ = 0 the cap moves DT's return by {capped - free:+.3f}, "
-                f"{abs(capped - free) / gap:.0%} of the paper's DLSTM-DT gap "
+                f". At σ = 0 the cap moves DT's return by {d.mean:+.3f}, "
+                f"{abs(d.mean) / gap:.0%} of the paper's DLSTM-DT gap "
                 f"({p_dlstm:.2f} - {p_dt:.2f} = {gap:.2f})"
             )
-        if free < FAILS:
+        free_state, capped_state = seed_state(pap), seed_state(rel)
+        if free_state == "falls":
             text += (
-                f". Without the cap DT falls as well ({free:.3f}; rule: under {FAILS}): the cap "
-                "alone does not explain DT's failure"
+                f". Without the cap DT falls as well ({seed_text(pap)}; rule: a seed falls under "
+                f"{FAILS}): the cap alone does not explain DT's failure"
             )
-        elif capped < FAILS:
-            text += f". Without the cap DT holds ({free:.3f}): the cap explains its failure"
+        elif capped_state == "falls" and free_state == "holds":
+            text += f". Without the cap DT holds ({seed_text(pap)}): the cap explains its failure"
     return [text + "."]
 
 
 def _timestep_statements(inp: Inputs) -> tuple[list[str], list[str]]:
     """Whether another timestep embedding of DT changes whether it holds: statements, open
-    points. Rule: an option decides where DT with it holds (≥ HOLDS) and with N(0, 1) falls
-    (< FAILS), or the other way round."""
+    points. Rule: an option decides where DT with it holds on every seed (≥ HOLDS) and with
+    N(0, 1) falls on every seed (< FAILS), or the other way round."""
     options = _groups(inp, "timestep")
     if not options:
         return [], []
@@ -128,11 +179,11 @@ def _timestep_statements(inp: Inputs) -> tuple[list[str], list[str]]:
         parts = [f"N(0, 1) {b_mean:.3f} over {len(b.means)} seed(s)"] + [
             f"{init} {float(np.mean(g.means)):.3f} over {len(g.means)}" for init, g in present
         ]
-        deciding = [
+        b_state = seed_state(_seed_dict(b))
+        deciding = [  # per seed: the option holds on every seed and N(0, 1) falls on every one
             str(init)
             for init, g in present
-            if (float(np.mean(g.means)) >= HOLDS and b_mean < FAILS)
-            or (float(np.mean(g.means)) < FAILS and b_mean >= HOLDS)
+            if {seed_state(_seed_dict(g)), b_state} == {"holds", "falls"}
         ]
         verdict = (
             f"the timestep embedding decides whether DT holds here ({', '.join(deciding)})"
@@ -150,60 +201,28 @@ def _timestep_statements(inp: Inputs) -> tuple[list[str], list[str]]:
     return out, open_points
 
 
-def _answer(inp, sigmas, paper, by_sigma, split, cap_ruled_out, fitted) -> list[str]:
-    """The paper's question answered from the statements' rules, where they allow it: is the
-    transformer crucial? No, where DT never holds on data DLSTM falls on and DLSTM holds on some
-    data DT falls on; then what is ruled out as DT's cause and what its failure goes with."""
+def earlier_answer_sigmas(inp: Inputs) -> list[float] | None:
+    """The earlier answer's rule, kept so the report can say where the new rules move it: on the
+    noise sweep's cells without model options, means over seeds; it answered "the transformer is
+    not crucial, DT the weaker" where at some σ DLSTM's mean holds (≥ HOLDS) and DT's falls
+    (< FAILS) and at no σ the other way round. The σ of that split, or None where it gave no
+    answer."""
+    sigmas, paper, _, _ = noise_data(inp)
     means = {m: [float(np.mean(v)) if v else None for v in paper[m]] for m in ("dt", "dlstm")}
-    dt_beats = [
-        s
+    pairs = [
+        (s, d, lstm)
         for s, d, lstm in zip(sigmas, means["dt"], means["dlstm"], strict=True)
-        if d is not None and lstm is not None and d >= HOLDS and lstm < FAILS
+        if d is not None and lstm is not None
     ]
-    if not split or dt_beats:
-        return []
-    text = (
-        "**Answer, by these numbers:** the transformer is not crucial for Furuta stabilization "
-        "from offline data, and here it is the weaker sequence model: at no σ does DT hold where "
-        "DLSTM falls, and at σ = " + ", ".join(f"{s:g}" for s, *_ in split) + " V DLSTM holds "
-        "where DT falls."
-    )
-    ruled = (["the ±1 V cap"] if cap_ruled_out else []) + (
-        ["a failure to fit the data"] if fitted else []
-    )
-    if ruled:
-        text += " Ruled out as DT's cause: " + " and ".join(ruled) + "."
-    holds = {
-        m: next((i for i, v in enumerate(means[m]) if v is not None and v >= HOLDS), None)
-        for m in ("dt", "dlstm")
-    }
-    stats = [inp.datasets.get(by_sigma[s], {}) for s in sigmas]
-    cells = [st.get("occupied_cells") for st in stats]
-    change = [st.get("step_change_ratio") for st in stats]
-    i, j = holds["dt"], holds["dlstm"]
-    if i is not None and j is not None and None not in cells and None not in change:
-        text += (
-            f" What changes along the sweep: the states' coverage grows slowly ({cells[0]} "
-            f"occupied cells at σ = 0, {cells[j]} at {sigmas[j]:g} V, {cells[-1]} at "
-            f"{sigmas[-1]:g} V), the command's step-to-step change fast ({change[0]:.2f}, "
-            f"{change[j]:.2f}, {change[-1]:.2f} of its RMS). DLSTM holds from σ = {sigmas[j]:g} V, "
-            f"DT from {sigmas[i]:g} V."
-        )
-        if j < i and cells[j] < 1.1 * cells[0]:
-            text += (
-                f" Where DLSTM starts to hold the coverage has grown by "
-                f"{cells[j] / cells[0] - 1:.0%} and the command's predictability has gone: "
-                "DLSTM's failure on the noise-free data goes with a predictable command, not "
-                "only with narrow states. Which of the two DT lacks, the sweep alone cannot "
-                "separate: the intended-label cells (wide states, predictable labels) can."
-            )
-    return [text]
+    split = [s for s, d, lstm in pairs if lstm >= HOLDS and d < FAILS]
+    dt_beats = [s for s, d, lstm in pairs if d >= HOLDS and lstm < FAILS]
+    return split if split and not dt_beats else None
 
 
 def conclusion(inp: Inputs) -> list[str]:
     """Statements the numbers support, each with the rule that made it; and what is open."""
     exp = inp.experiment
-    sigmas, paper, release, by_sigma = noise_data(inp)
+    sigmas, _, _, by_sigma = noise_data(inp)
     out: list[str] = []
     open_points: list[str] = []
     if not sigmas or 0.0 not in by_sigma:
@@ -224,50 +243,57 @@ def conclusion(inp: Inputs) -> list[str]:
             f"{m0['dlstm']:.3f} (mean over seeds; the paper: DT {paper_dt}, DLSTM "
             f"{paper_dlstm})."
         )
-        if m0["dt"] < FAILS and m0["dlstm"] < FAILS:
+        s0 = {m: _seed_dict(groups.get((key0, m, (), "paper"))) for m in ("dt", "dlstm")}
+        if seed_state(s0["dt"]) == "falls" and seed_state(s0["dlstm"]) == "falls":
             out.append(
-                f"Both fall below {FAILS} (rule: a model fails below {FAILS} of 6.0): the "
-                "failure on these data is not the transformer's; DLSTM fails with it."
+                f"Both fall below {FAILS} on every seed (rule: a seed fails below {FAILS} of "
+                "6.0): the failure on these data is not the transformer's; DLSTM fails with it."
             )
-        elif m0["dt"] < FAILS <= HOLDS <= m0["dlstm"]:
-            out.append("DT fails and DLSTM holds: the paper's result is reproduced here.")
-        out.extend(_seeds_at_zero(groups, key0))
-    # A model "holds from σ" only where every smaller σ has its cells and fails there.
+        elif seed_state(s0["dt"]) == "falls" and seed_state(s0["dlstm"]) == "holds":
+            out.append(
+                "DT falls and DLSTM holds on every seed: the paper's result is reproduced here, "
+                f"{budget_phrase(inp)}."
+            )
+        out.extend(_seeds_at_zero(inp, groups, key0))
+    # per seed: at which σ a model holds on every seed, falls on every seed, or is mixed
     parts, decided_by_data = [], False
     for model in MODEL_NAMES:
-        means = [np.mean(v) if v else None for v in paper[model]]
-        held = [i for i, m in enumerate(means) if m is not None and m >= HOLDS]
+        seeds = [_seed_dict(groups.get((by_sigma[s], model, (), "paper"))) for s in sigmas]
+        states = [seed_state(v) for v in seeds]
+        held = [i for i, st in enumerate(states) if st == "holds"]
         if not held:
             continue
-        first = held[0]
-        below = means[:first]
-        if all(m is not None for m in below):
-            parts.append(f"{MODEL_NAMES[model]} from σ = {sigmas[first]:g} V")
-            decided_by_data |= bool(below) and below[0] is not None and below[0] < FAILS
-        else:
-            missing = [f"{sigmas[i]:g}" for i, m in enumerate(below) if m is None]
-            parts.append(
-                f"{MODEL_NAMES[model]} at σ = {sigmas[first]:g} V (σ = {', '.join(missing)} "
-                "missing)"
-            )
-    # the same data, where DLSTM holds and DT falls: what the architecture decides
-    split = [
-        (s, np.mean(paper["dt"][i]), np.mean(paper["dlstm"][i]), paper["dt"][i], paper["dlstm"][i])
-        for i, s in enumerate(sigmas)
-        if paper["dt"][i]
-        and paper["dlstm"][i]
-        and np.mean(paper["dlstm"][i]) >= HOLDS
-        and np.mean(paper["dt"][i]) < FAILS
-    ]
+        text = (
+            f"{MODEL_NAMES[model]} holds on every seed at σ = "
+            + ", ".join(f"{sigmas[i]:g}" for i in held)
+            + " V"
+        )
+        mixed = [i for i, st in enumerate(states) if st == "mixed"]
+        if mixed:
+            text += " and " + "; ".join(f"at {sigmas[i]:g} V {seed_text(seeds[i])}" for i in mixed)
+        missing = [f"{sigmas[i]:g}" for i, st in enumerate(states[: held[0]]) if st == "none"]
+        if missing:
+            text += f" (σ = {', '.join(missing)} missing)"
+        parts.append(text)
+        decided_by_data |= states[0] == "falls"
+    # the same data, where DLSTM is ahead of DT (per seed and Welch): what the architecture decides
+    split = []
+    for s in sigmas:
+        dt = _seed_dict(groups.get((by_sigma[s], "dt", (), "paper")))
+        dl = _seed_dict(groups.get((by_sigma[s], "dlstm", (), "paper")))
+        if dt and dl:
+            sign, test = ahead(dl, dt, thresholds=True)
+            if sign > 0:
+                split.append((s, dt, dl, test))
     if parts:
         text = (
-            "With noise on the expert's command the models hold the pendulum (rule: mean over "
-            f"seeds ≥ {HOLDS}): " + ", ".join(parts) + "."
+            f"With noise on the expert's command, {budget_phrase(inp)} (rule: a seed holds at "
+            f"≥ {HOLDS}, falls below {FAILS}): " + "; ".join(parts) + "."
         )
         if decided_by_data:
             text += (
-                " The same model that fails on the noise-free data holds on noisy data: what "
-                "decides the outcome is the data"
+                " The same model that falls on every seed of the noise-free data holds on every "
+                "seed of noisy data: what decides the outcome is the data"
                 + (", not the architecture." if not split else " (and, below, the architecture).")
             )
         out.append(text)
@@ -275,15 +301,16 @@ def conclusion(inp: Inputs) -> list[str]:
         open_points.append("No σ of the sweep has a model holding yet (cells missing or failing).")
     if split:
         out.append(
-            "On the same data DLSTM holds and DT falls (rules as above) at "
-            + ", ".join(
-                f"σ = {s:g} V (DT {d:.3f} over {len(ds)} seed(s), DLSTM {lstm:.3f} over {len(ls)})"
-                for s, d, lstm, ds, ls in split
+            f"On the same data, {budget_phrase(inp)}, DLSTM is ahead of DT (rule: Welch p < 0.05 "
+            "and more seeds holding) at "
+            + "; ".join(
+                f"σ = {s:g} V (DT {seed_text(dt)}; DLSTM {seed_text(dl)}; {test})"
+                for s, dt, dl, test in split
             )
             + ": DT needs much noisier data than DLSTM to hold, so on these data the "
             "architecture matters too, in the direction of the paper."
         )
-    out += _cap_statements(inp, sigmas, paper, release, key0)
+    out += _cap_statements(inp, sigmas, by_sigma, key0)
     # fits and falls, or has not fitted
     loss_dt = [
         r["learning_curve"][-1]["loss"]
@@ -293,10 +320,8 @@ def conclusion(inp: Inputs) -> list[str]:
         r["learning_curve"][-1]["loss"]
         for r in groups.get((key0, "dlstm", (), "paper"), Group((), [])).results.values()
     ]
-    fitted = None
     if loss_dt and loss_lstm and m0["dt"] is not None and m0["dt"] < FAILS:
         ratio = np.mean(loss_dt) / np.mean(loss_lstm)
-        fitted = bool(ratio < 3)
         verdict = (
             "DT fits its data about as well as DLSTM and still falls: a failure in closed loop, "
             "not of fitting"
@@ -317,17 +342,18 @@ def conclusion(inp: Inputs) -> list[str]:
             + ")."
         )
     labels = _groups(inp, "labels")
-    lab = {m: _mean(g) for (_, m, _, _), g in labels.items()}
-    if lab and all(v is not None for v in lab.values()):
-        held = [MODEL_NAMES[m] for m, v in lab.items() if v >= HOLDS]
+    lab = {m: _seed_dict(g) for (_, m, _, _), g in labels.items()}
+    if lab and all(lab.values()):
+        held = [MODEL_NAMES[m] for m, v in lab.items() if seed_state(v) == "holds"]
         out.append(
-            "With the noisy run's states but the expert's clean labels (intended labels): "
-            + ", ".join(f"{MODEL_NAMES[m]} {v:.3f}" for m, v in lab.items())
+            f"With the noisy run's states but the expert's clean labels (intended labels), "
+            f"{budget_phrase(inp)}: "
+            + "; ".join(f"{MODEL_NAMES[m]} {seed_text(v)}" for m, v in lab.items())
             + (
-                f". {', '.join(held)} still hold: the spread of states, not the noise in the "
-                "labels, is what the noise-free data lack."
+                f". {', '.join(held)} still hold on every seed: the spread of states, not the "
+                "noise in the labels, is what the noise-free data lack for them."
                 if held
-                else ". None holds: the wider states alone do not suffice."
+                else ". None holds on every seed: the wider states alone do not suffice."
             )
         )
     else:
@@ -336,8 +362,6 @@ def conclusion(inp: Inputs) -> list[str]:
     out += timestep
     open_points += timestep_open
     out += rtg_statements(inp)
-    cap_ruled_out = release["dt"][0] is not None and m0["dt"] is not None and m0["dt"] < FAILS
-    out += _answer(inp, sigmas, paper, by_sigma, split, cap_ruled_out, fitted)
     missing = [c.id for c in exp.cells if c.id not in inp.results]
     if missing:
         open_points.append(

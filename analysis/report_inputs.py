@@ -47,6 +47,9 @@ class Inputs:
     bf16: dict[str, dict[str, Any]]  # the cells trained in bf16 (results folder BUDGET-bf16)
     rig: list[dict[str, Any]]
     damaged: dict[Path, str] = field(default_factory=dict)  # file -> what is wrong with it
+    # budget name -> cell id -> result, for the experiment's budgets of more steps than this one
+    # (the default precision where a cell has both): what the answer's budget question reads
+    other_budgets: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
 
 
 def _read_json_folder(
@@ -90,6 +93,16 @@ def read_inputs(
     datasets = _read_json_folder(results_dir / "datasets", load_dataset_stats, damaged)
     rig = list(_read_json_folder(results_dir / "rig", load_rig, damaged).values())
     other = "bf16" if DEFAULT_PRECISION == "fp32" else "fp32"
+    other_budgets = {}
+    for name, b in experiment.budgets.items():
+        if b.steps <= chosen.steps:
+            continue
+        found = {
+            p: load_results(experiment, results_dir, name, p, damaged)
+            for p in (other, DEFAULT_PRECISION)
+        }
+        if any(found.values()):
+            other_budgets[name] = {**found[other], **found[DEFAULT_PRECISION]}
     return Inputs(
         experiment=experiment,
         budget=budget,
@@ -104,4 +117,5 @@ def read_inputs(
         bf16=by_precision["bf16"],
         rig=rig,
         damaged=damaged,
+        other_budgets=other_budgets,
     )

@@ -9,12 +9,14 @@ import numpy as np
 
 from ctrlbox.analysis.report_inputs import Inputs
 from ctrlbox.analysis.results_table import (
+    DIRTY_MARK,
     MISSING,
     MODEL_NAMES,
     TASK_NAMES,
     Group,
     action_noise,
     group_cells,
+    is_dirty,
     mean_ci,
     paper_dataset,
     paper_value,
@@ -216,9 +218,10 @@ def precision_table(inp: Inputs) -> str:
         if a is None:
             only_bf16 += 1
             continue
+        mark = DIRTY_MARK if is_dirty(a) or is_dirty(b) else ""
         rows.append(
             [
-                f"`{cell_id}`",
+                f"`{cell_id}`{mark}",
                 f"{a['mean']:.4f} ± {a['std']:.4f}",
                 f"{b['mean']:.4f} ± {b['std']:.4f}",
                 f"{a['learning_curve'][-1]['loss']:.5f} / {b['learning_curve'][-1]['loss']:.5f}",

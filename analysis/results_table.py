@@ -21,6 +21,20 @@ from ctrlbox.analysis.result_files import DamagedFileError, load_result
 
 MISSING = "missing"
 BF16_MARK = " ᵇ"  # after a per-seed number: the cell was trained in bf16
+DIRTY_MARK = " ᵈ"  # after a per-seed number: trained from uncommitted code (see is_dirty)
+
+
+def is_dirty(result: dict[str, Any]) -> bool:
+    """Whether a result was made from code with uncommitted changes: its ``code.git_commit`` ends
+    in ``+dirty``, or it records ``allow_dirty: true`` (at the top or under ``code``)."""
+    code = result.get("code", {})
+    return (
+        str(code.get("git_commit", "")).endswith("+dirty")
+        or result.get("allow_dirty") is True
+        or code.get("allow_dirty") is True
+    )
+
+
 MODEL_NAMES = {"dt": "DT", "dlstm": "DLSTM", "bc": "BC"}
 TASK_NAMES = {
     "pendulum": "Pendulum-v1 (swing-up)",
@@ -58,11 +72,13 @@ class Group:
         return len(self.results) == len(self.cells)
 
     def per_seed(self, seed: int) -> str:
-        """mean ± std over the evaluation episodes; ``BF16_MARK`` after a cell trained in bf16."""
+        """mean ± std over the evaluation episodes; ``DIRTY_MARK`` after a cell trained from
+        uncommitted code, ``BF16_MARK`` after a cell trained in bf16."""
         r = self.results.get(seed)
         if r is None:
             return MISSING
-        mark = BF16_MARK if r.get("precision") == "bf16" else ""
+        mark = DIRTY_MARK if is_dirty(r) else ""
+        mark += BF16_MARK if r.get("precision") == "bf16" else ""
         return f"{r['mean']:.3f} ± {r['std']:.3f}{mark}"
 
     def over_seeds(self) -> str:
@@ -74,6 +90,8 @@ class Group:
         text = f"{mean:.3f}" if len(m) == 1 else f"{mean:.3f} [{lo:.3f}, {hi:.3f}]"
         if not self.complete:
             text += f" ({len(m)} of {len(self.cells)} seeds)"
+        if any(is_dirty(r) for r in self.results.values()):
+            text += DIRTY_MARK  # some of its seeds were trained from uncommitted code
         if any(r.get("precision") == "bf16" for r in self.results.values()):
             text += BF16_MARK  # some of its seeds were trained in bf16
         return text

@@ -209,7 +209,9 @@ def test_the_conclusion_follows_from_the_numbers(report):
     assert "Both fall below 3.0" in conclusion
     assert "DT in 0 of 3 (0.900, 1.100, 0.700); DLSTM in 0 of 3 (2.100, 2.400, 2.300)" in conclusion
     assert "a matter of the seed" not in conclusion  # no DLSTM seed holds
-    assert "DT from σ = 0.5 V" in conclusion and "BC from σ = 0 V" in conclusion
+    # per seed, not by the mean over seeds
+    assert "DT holds on every seed at σ = 0.5 V" in conclusion
+    assert "BC holds on every seed at σ = 0, 0.5 V" in conclusion
     assert "what decides the outcome is the data" in conclusion
     assert "1 of 17" not in conclusion  # 18 cells in the file, 17 files
     assert "1 of 18 cells are missing" in conclusion
@@ -236,7 +238,7 @@ def test_the_figures_are_images_of_the_stated_size(report):
 def test_the_conclusion_claims_nothing_about_cells_that_are_missing(tmp_path):
     text, _ = make_report(tmp_path, keep=lambda cell_id: cell_id.startswith("noisy."))
     conclusion = text.split("## Conclusion", 1)[1]
-    assert "DT at σ = 0.5 V (σ = 0 missing)" in conclusion
+    assert "DT holds on every seed at σ = 0.5 V (σ = 0 missing)" in conclusion
     assert "from σ" not in conclusion
     assert "decides the outcome" not in conclusion
     assert "the paper's comparison cannot be checked yet" in conclusion
@@ -343,22 +345,34 @@ def test_data_where_dlstm_holds_and_dt_falls_are_named(tmp_path):
     falls = [(f"noisy.dt.paper.s{i}", m) for i, m in enumerate((1.0, 1.1, 0.9))]
     text, _ = make_report(tmp_path, bf16=falls)
     conclusion = text.split("## Conclusion", 1)[1]
-    assert "DLSTM holds and DT falls (rules as above) at σ = 0.5 V (DT 1.000 over 3 seed(s), " in (
-        conclusion
-    )
-    assert "DLSTM 5.975 over 2)" in conclusion and "architecture matters too" in conclusion
-    # the answer: DT never holds where DLSTM falls; fitting (loss ratio 2) is ruled out, the cap
-    # is not (no release cell), and with DT holding nowhere no σ is named for it
-    answer = row_of(conclusion, "**Answer, by these numbers:**")
-    assert "at σ = 0.5 V DLSTM holds where DT falls" in answer
-    assert "Ruled out as DT's cause: a failure to fit the data." in answer
-    assert "cap" not in answer and "DT from" not in answer
+    assert (
+        "DLSTM is ahead of DT (rule: Welch p < 0.05 and more seeds holding) at σ = 0.5 V (DT "
+        "falls on 3 of 3 seeds (1.000, 1.100, 0.900); DLSTM holds on 2 of 2 seeds (5.980, "
+        "5.970); Welch p = "
+    ) in conclusion
+    assert "architecture matters too" in conclusion
+    # the answer: DLSTM ahead at σ 0.5 only (at σ 0 DLSTM is higher, Welch significant, but no
+    # seed of either holds: not counted); fitting (loss ratio 2) is ruled out, the cap is not
+    # measured (no release cell)
+    answer = text.split("## Answer", 1)[1].split("## The paper's claims", 1)[0]
+    stab = row_of(answer, "Furuta stabilization", "does the transformer matter?")
+    assert "σ = 0 V: not separated" in stab and "no more seeds hold: not counted" in stab
+    assert "DLSTM is ahead at σ = 0.5 V, DT nowhere" in stab
+    assert "at the `cpu` budget, 6,000 steps" in stab
+    ruled = row_of(answer, "ruled out as the cause of DT's fall")
+    assert "a failure to fit the data (final training loss DT/DLSTM 2.0" in ruled
+    assert "cap" not in ruled
+    assert "these rules keep it" in row_of(answer, "the earlier rule")
 
 
 def test_no_split_is_claimed_where_both_hold(report):
     text, _ = report
     assert "DLSTM holds and DT falls" not in text.split("## Conclusion", 1)[1]
-    assert "**Answer" not in text  # no σ where one holds and the other falls: nothing to answer
+    answer = text.split("## Answer", 1)[1].split("## The paper's claims", 1)[0]
+    assert "DLSTM ahead" not in answer and "DT ahead" not in answer
+    assert "the earlier rule (means over seeds, cells without model options only) gave no " in (
+        answer
+    )
 
 
 TIMESTEP_AND_RELEASE = """
@@ -396,9 +410,12 @@ def test_the_conclusion_weighs_the_cap_and_the_timestep_embedding(tmp_path, smal
     )
     conclusion = text.split("## Conclusion", 1)[1]
     # DT over seeds (0.9, 1.1, 0.7) = 0.9 without the cap, 0.5 with it; the paper's gap 5.47
-    assert "σ = 0: 0.500 vs 0.900" in conclusion
+    # seed against seed: release s0 0.5 against paper s0 0.9 (not against the 3-seed mean)
+    assert "σ = 0: -0.400 (seed 0 against seed 0)" in conclusion
     assert "the cap moves DT's return by -0.400, 7% of the paper's DLSTM-DT gap" in conclusion
-    assert "Without the cap DT falls as well (0.900" in conclusion
+    assert "Without the cap DT falls as well (falls on 3 of 3 seeds (0.900, 1.100, 0.700)" in (
+        conclusion
+    )
     assert "the cap alone does not explain DT's failure" in conclusion
     line = (
         f"DT's timestep embedding at σ = 0 V: N(0, 1) 0.900 over 3 seed(s), 0.02 {small_init:.3f}"
@@ -423,16 +440,20 @@ models = ["dt", "dlstm"]
 """
 
 
-def test_the_answer_names_what_changes_where_dlstm_starts_to_hold(tmp_path):
-    # σ 0.05: DLSTM holds, DT falls; σ 0.5: both hold; σ 0: both fall
+def test_the_answer_says_where_it_moves_the_earlier_rule(tmp_path):
+    # σ 0.05: one seed each, DLSTM 5.98 and DT 1.0: the earlier rule (means) named it; one seed a
+    # side cannot be tested, so the new rules do not separate the two there
     means = [("mid.dt.paper.s0", 1.0), ("mid.dlstm.paper.s0", 5.98)]
     text, _ = make_report(tmp_path, extra=MID, extra_means=means)
-    answer = row_of(text.split("## Conclusion", 1)[1], "**Answer, by these numbers:**")
-    assert "at σ = 0.05 V DLSTM holds where DT falls" in answer
-    assert "(402 occupied cells at σ = 0, 410 at 0.05 V, 574 at 0.5 V)" in answer
-    assert "step-to-step change fast (0.02, 0.45, 1.12 of its RMS)" in answer
-    assert "DLSTM holds from σ = 0.05 V, DT from 0.5 V." in answer
-    assert "the coverage has grown by 2% and the command's predictability has gone" in answer
+    answer = text.split("## Answer", 1)[1].split("## The paper's claims", 1)[0]
+    stab = row_of(answer, "Furuta stabilization", "does the transformer matter?")
+    assert "σ = 0.05 V: not separated" in stab
+    assert "no Welch test: fewer than 2 seeds on a side" in stab
+    earlier = row_of(answer, "the earlier rule")
+    assert "answered that DLSTM holds where DT falls at σ = 0.05 V" in earlier
+    assert "move it: σ = 0.05 V dropped (per seed and by Welch's test" in earlier
+    data = row_of(answer, "Furuta stabilization", "does the data matter?")
+    assert "grows from 402 at σ = 0 to 574 at 0.5 V" in data
 
 
 def _cells(row: str) -> list[str]:
