@@ -166,11 +166,19 @@ class Experiment:
             )
         return self.budgets[name]
 
-    def select(self, pattern: str | None) -> list[Cell]:
+    def select(self, pattern: str | list[str] | tuple[str, ...] | None) -> list[Cell]:
         """The cells of table ``pattern``, or else those whose id matches it (a shell-style
-        glob, or a substring); all for None."""
-        if not pattern:
+        glob, or a substring); all for None. Several patterns (``--only`` repeated) select the
+        cells that match any of them, in the file's order."""
+        patterns = [pattern] if isinstance(pattern, str) else [p for p in pattern or () if p]
+        if not patterns:
             return list(self.cells)
+        chosen: set[str] = set()
+        for one in patterns:
+            chosen.update(c.id for c in self._select_one(one))
+        return [c for c in self.cells if c.id in chosen]
+
+    def _select_one(self, pattern: str) -> list[Cell]:
         if any(c.table == pattern for c in self.cells):
             return [c for c in self.cells if c.table == pattern]
         from fnmatch import fnmatch

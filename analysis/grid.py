@@ -61,6 +61,9 @@ class CellJob:
     # Result files (one a precision) whose existence means the cell is done: another grid may
     # have finished it since this job was made; then it is skipped.
     done_if: tuple[str, ...] = ()
+    # Trained from code with uncommitted changes, as ``grid run --allow-dirty`` lets it: the
+    # result says so (``"allow_dirty": true``) beside the commit's ``+dirty`` mark.
+    allow_dirty: bool = False
 
 
 # ---------------------------------------------------------------------- paths and state
@@ -184,6 +187,41 @@ def dataset_sha256(dataset_id: str) -> str:
 
 # The committed result folders: `git status` ignores them when it decides if the code is dirty.
 RESULTS_PATHSPEC = (":(exclude)analysis/results", ":(exclude)report")
+# The checkout whose commit a result records (this file's package's root).
+SOURCE_ROOT = Path(__file__).resolve().parent.parent
+
+
+def changed_code(root: Path | None = None) -> list[str]:
+    """The tracked files of the checkout at ``root`` (default :data:`SOURCE_ROOT`) that differ
+    from its commit, the result folders aside; empty where it is clean or not a checkout."""
+    try:
+        out = subprocess.run(  # results are data, not code: their changes do not count
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", *RESULTS_PATHSPEC],
+            cwd=root or SOURCE_ROOT,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return []
+    if out.returncode:
+        return []
+    return [line[3:] for line in out.stdout.splitlines() if line.strip()]
+
+
+def head_commit(root: Path | None = None) -> str:
+    """The commit checked out at ``root`` (default :data:`SOURCE_ROOT`), or ``unknown``."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=root or SOURCE_ROOT,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return (out.stdout.strip() if out.returncode == 0 else "") or "unknown"
 
 
 def code_version(root: Path | None = None) -> dict[str, str]:
@@ -197,26 +235,9 @@ def code_version(root: Path | None = None) -> dict[str, str]:
         except PackageNotFoundError:
             return "unknown"
 
-    here = root or Path(__file__).resolve().parent.parent  # the checkout's root
-    commit = "unknown"
-    try:
-        commit = (
-            subprocess.run(
-                ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10
-            ).stdout.strip()
-            or "unknown"
-        )
-        dirty = subprocess.run(  # results are data, not code: their changes do not count
-            ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", *RESULTS_PATHSPEC],
-            cwd=here,
-            capture_output=True,
-            text=True,
-            timeout=10,
-        ).stdout.strip()
-        if dirty and commit != "unknown":
-            commit += "+dirty"
-    except (OSError, subprocess.SubprocessError):
-        pass
+    commit = head_commit(root)
+    if commit != "unknown" and changed_code(root):
+        commit += "+dirty"
     return {
         "ctrlbox": ver("ctrlbox"),
         "torch": ver("torch"),
@@ -438,6 +459,7 @@ def _train_cell(job: CellJob, on_epoch: Callable[[dict], None] | None) -> dict[s
         "device": job.device,
         "learning_curve": [{k: v for k, v in r.items() if k != "returns"} for r in curve],
         "code": job.code,
+        **({"allow_dirty": True} if job.allow_dirty else {}),
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime()),
         "wall_seconds_this_run": time.time() - started,
     }
@@ -457,10 +479,12 @@ def make_jobs(
     device: str,
     precision: str,
     force: bool = False,
+    allow_dirty: bool = False,
 ) -> tuple[list[CellJob], list[Cell], dict[str, list[Cell]]]:
     """The jobs to run, the cells skipped because their result exists in any precision (unless
     ``force``: then they train again, in ``precision``), and the cells that wait for a dataset not
-    collected yet (by dataset id)."""
+    collected yet (by dataset id). ``allow_dirty``: the jobs' results say they were trained from
+    code with uncommitted changes, where the checkout has some."""
     from ctrlbox.learned.datasets import DatasetError
     from ctrlbox.learned.train import PRECISIONS
 
@@ -500,6 +524,7 @@ def make_jobs(
                 code=code,
                 fresh=force,  # its checkpoint goes in the worker, once the cell is locked
                 done_if=done_if,
+                allow_dirty=allow_dirty and code["git_commit"].endswith("+dirty"),
             )
         )
     return jobs, skipped, waiting

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.console import Console
 
 from ctrlbox.analysis.grid_options import (
     BudgetOpt,
@@ -17,6 +18,9 @@ from ctrlbox.analysis.grid_options import (
     ResultsOpt,
     RunsOpt,
     load_with_budget,
+    only_flags,
+    select_or_fail,
+    shown_only,
 )
 from ctrlbox.cli_output import err_console, fail
 from ctrlbox.learned.train import DEFAULT_PRECISION
@@ -47,18 +51,26 @@ def probe_cmd(
     from ctrlbox.learned.checkpoint import CheckpointError
 
     experiment, chosen = load_with_budget(file, budget)
-    done = skipped = 0
-    for cell in experiment.select(only):
-        if cell.seed not in seed:
-            continue
+    selected = select_or_fail(experiment, only, file)
+    cells = [c for c in selected if c.seed in seed]
+    if not cells:
+        seeds = ", ".join(str(s) for s in sorted({c.seed for c in selected}))
+        fail(
+            f"no selected cell has seed {', '.join(map(str, seed))}; their seeds: {seeds} "
+            "(--seed N, repeatable)"
+        )
+    done = already = 0
+    missing = []  # cells without a result and a checkpoint: nothing to probe
+    for cell in cells:
         result, ckpt = finished_cell(results, runs, chosen, cell, precision)
         if result is None:
-            skipped += 1
+            missing.append(cell)
             continue
         folder = run_folder(chosen, result.get("precision", "fp32"))
         out = results / folder / "probes" / f"{cell.id}.json"
         try:
             if load_probe(out) is not None and not force:
+                already += 1
                 continue
         except DamagedFileError as exc:
             err_console.print(
@@ -82,15 +94,77 @@ def probe_cmd(
             rtg += f"; window {w['mean']:.3f}, streaming {st['mean']:.3f}"
         err_console.print(f"{cell.id}: {rtg} ({time.perf_counter() - started:.0f} s)")
         done += 1
+    if not missing:
+        if done:
+            err_console.print(f"probed {done} cells; {already} had their probes already")
+        else:
+            err_console.print(
+                f"done already: all {already} selected cells have their probes (--force probes "
+                "them again)"
+            )
+        return
+    everything = {c.id for c in missing} == {c.id for c in selected}
+    flags = only_flags(only) if everything else None
+    hint = train_hint(file, chosen, missing, flags, results, runs, precision)
+    if not done and not already:
+        fail(
+            f"nothing to probe: none of the {len(missing)} selected cells has a result and a "
+            f"checkpoint (in {results} and {runs}); {hint}",
+            code=1,
+        )
     err_console.print(
-        f"probed {done} cells; {skipped} without a result or a checkpoint were left out"
+        f"probed {done} cells; {already} had their probes already; {len(missing)} without a "
+        f"result or a checkpoint were left out ({hint})",
+        soft_wrap=True,
+        highlight=False,
     )
+
+
+def train_hint(
+    file: Path,
+    budget,  # Budget
+    missing: list,
+    flags: str | None,
+    results: Path,
+    runs: Path,
+    precision: str,
+) -> str:
+    """What makes the checkpoints of the ``missing`` cells: the ``ctrlbox grid run`` line that
+    trains those cells and no other (``flags``, the user's ``--only``, where they select exactly
+    these; else an ``--only`` a cell), with --force where a cell has its result but no checkpoint
+    (the checkpoints are not committed: a fresh clone has the results alone)."""
+    from ctrlbox.analysis.grid import read_result, result_path
+    from ctrlbox.learned.train import PRECISIONS
+
+    have_result = [
+        c
+        for c in missing
+        if any(read_result(result_path(results, budget, c, p)) for p in PRECISIONS)
+    ]
+    if flags is None:
+        flags = " ".join(f"--only '{c.id}'" for c in missing)
+    cmd = f"ctrlbox grid run {file} --budget {budget.name}" + (f" {flags}" if flags else "")
+    if results != Path("analysis/results"):
+        cmd += f" --results {results}"
+    if runs != Path("runs/grid"):
+        cmd += f" --runs {runs}"
+    if have_result:
+        cmd += f" --precision {precision} --force"
+        why = (
+            f"{len(have_result)} of them have a result but no checkpoint (checkpoints are not "
+            "committed): train them again, which rewrites their result files"
+        )
+        return f"{why}: {cmd}"
+    return f"train them first: {cmd}"
 
 
 def rig_cmd(
     file: FileArg,
     budget: BudgetOpt = "cpu",
-    only: Annotated[str | None, typer.Option(help="Only rows whose name holds this.")] = None,
+    only: Annotated[
+        list[str] | None,
+        typer.Option(help="Only rows whose name holds this (repeat it: rows holding any)."),
+    ] = None,
     episodes: Annotated[int, typer.Option(min=1, help="Episodes per row and seed.")] = 30,
     cell_seed: Annotated[
         list[int] | None,
@@ -124,11 +198,17 @@ def rig_cmd(
     from ctrlbox.analysis.rig import read_row, row_seeds, run_row, write_row
 
     experiment, chosen = load_with_budget(file, budget)
-    rows = [r for r in experiment.rig if not only or only in r["row"]]
+    rows = [r for r in experiment.rig if not only or any(o in r["row"] for o in only)]
     if not rows:
-        fail(f"no rig row in {file}" + (f" holds {only!r}" if only else ""))
+        names = "; ".join(r["row"] for r in experiment.rig)
+        fail(
+            f"no rig row in {file}"
+            + (f" holds {shown_only(only)}; rows: {names}" if only and names else "")
+        )
     cells = {c.id: c for c in experiment.cells}
     jobs = []
+    already = 0
+    missing: dict[str, object] = {}  # cell id -> cell: rows left out for want of a checkpoint
     for row in rows:
         for s in row_seeds(row):
             if cell_seed and s not in cell_seed:
@@ -145,16 +225,36 @@ def rig_cmd(
                 done = None
             if done and done.get("episodes", 0) >= episodes and not force:
                 err_console.print(f"done already: {row['row']}, seed {s} ({done['episodes']} ep.)")
+                already += 1
                 continue
             _, ckpt = finished_cell(results, runs, chosen, cells[row["cells"][s]], precision)
             if ckpt is None:
                 err_console.print(
                     f"[yellow]left out:[/] {row['row']}, seed {s}: no checkpoint of "
-                    f"{row['cells'][s]} in {runs} "
-                    f"(run the cell first: ctrlbox grid run {file} --only '{row['cells'][s]}')"
+                    f"{row['cells'][s]} in {runs}"
                 )
+                missing[row["cells"][s]] = cells[row["cells"][s]]
                 continue
             jobs.append((row, s, ckpt))
+    hint = ""
+    if missing:
+        hint = train_hint(file, chosen, list(missing.values()), None, results, runs, precision)
+    if not jobs:
+        if not missing and not already:
+            fail(f"no seed {', '.join(map(str, cell_seed or []))} in the selected rig rows")
+        if missing:
+            fail(
+                f"nothing to run on the rig: {len(missing)} cells of the selected rows have no "
+                f"checkpoint in {runs}"
+                + (f" ({already} rows and seeds are done already)" if already else "")
+                + f"; {hint}",
+                code=1,
+            )
+        err_console.print(
+            f"done already: all {already} selected rows and seeds have results of at least "
+            f"{episodes} episodes (--force runs them again)"
+        )
+        return
 
     def one(job) -> str:
         row, s, ckpt = job
@@ -187,6 +287,13 @@ def rig_cmd(
         pool.shutdown(cancel_futures=True)  # the rows under way finish and are kept; no new one
         fail(str(exc), code=1)
     pool.shutdown()
+    if missing:
+        err_console.print(
+            f"{len(jobs)} rows and seeds run; {len(missing)} cells without a checkpoint were "
+            f"left out ({hint})",
+            soft_wrap=True,
+            highlight=False,
+        )
 
 
 def ship_cmd(
@@ -244,3 +351,248 @@ def ship_cmd(
         )
         shipped += 1
     err_console.print(f"{shipped} policies in {into or PRETRAINED_DIR}")
+
+
+def verify_cmd(
+    file: FileArg,
+    cell_id: Annotated[str, typer.Argument(metavar="CELL", help="The cell's id, as status shows.")],
+    budget: BudgetOpt = "cpu",
+    precision: Annotated[
+        str | None,
+        typer.Option(help="Which result to verify where the cell has one in each precision."),
+    ] = None,
+    allow_other_commit: Annotated[
+        bool,
+        typer.Option(help="Retrain although HEAD is not the commit the result records."),
+    ] = False,
+    alpha: Annotated[
+        float, typer.Option(min=0.0, max=1.0, help="Significance level of the paired test.")
+    ] = 0.01,
+    atol: Annotated[
+        float,
+        typer.Option(min=0.0, help="Mean paired difference (return units) that always passes."),
+    ] = 0.01,
+    results: ResultsOpt = Path("analysis/results"),
+) -> None:
+    """Retrain one cell from the inputs its result file records and say whether it reproduces
+    the recorded returns (exit 0) or not (exit 1).
+
+    The retraining goes to a temporary folder: the result file and the cell's checkpoint are
+    left as they are. Refused (exit 2) when the dataset's SHA-256 is not the recorded one, or
+    HEAD is not the recorded commit (--allow-other-commit retrains anyway). The dataset hash,
+    budget and cell, and the first logged losses are compared bit for bit; the returns, paired
+    by start state, by the rule printed first (a paired t-test at --alpha beyond --atol).
+    Example: ctrlbox grid verify experiments/paper.toml stabilize-noise05.bc.paper.s0
+    """
+    import difflib
+    import tempfile
+
+    from rich.markup import escape
+    from rich.table import Table
+
+    from ctrlbox.analysis import provenance as pv
+    from ctrlbox.analysis.grid import (
+        CellJob,
+        changed_code,
+        code_version,
+        cpu_model,
+        dataset_sha256,
+        head_commit,
+        read_result,
+        result_path,
+        run_cell,
+    )
+    from ctrlbox.learned.datasets import DatasetError
+    from ctrlbox.learned.train import PRECISIONS, resolve_device, resolve_precision
+
+    experiment, chosen = load_with_budget(file, budget)
+    cells = {c.id: c for c in experiment.cells}
+    if cell_id not in cells:
+        close = difflib.get_close_matches(cell_id, list(cells), n=3, cutoff=0.5)
+        fail(
+            f"no cell {cell_id!r} in {file}; "
+            + (f"did you mean {', '.join(close)}? " if close else "")
+            + f"ctrlbox grid status {file} lists the {len(cells)} cells"
+        )
+    cell = cells[cell_id]
+    if precision is not None and precision not in PRECISIONS:
+        fail(f"unknown precision {precision!r}; valid: {', '.join(PRECISIONS)}")
+    order = dict.fromkeys((precision or DEFAULT_PRECISION, *PRECISIONS))
+    found = [(p, result_path(results, chosen, cell, p)) for p in order]
+    found = [(p, path, r) for p, path in found if (r := read_result(path)) is not None]
+    if precision is not None:
+        found = [f for f in found if f[0] == precision]
+    if not found:
+        fail(
+            f"{cell_id} has no result at budget {chosen.name} in {results}"
+            + (f" in {precision}" if precision else "")
+            + f": nothing to verify; train it first: ctrlbox grid run {file} --budget "
+            f"{chosen.name} --only '{cell_id}'"
+            + (f" --results {results}" if results != Path("analysis/results") else "")
+        )
+    _, recorded_path, recorded = found[0]
+    console = err_console
+    console.print(f"verifying {cell_id} against {recorded_path}", highlight=False)
+
+    # ---- what must hold before anything trains: the very data, the very code
+    dataset_id, recorded_sha = recorded["dataset"]["id"], recorded["dataset"]["sha256"]
+    try:
+        sha = dataset_sha256(dataset_id)
+    except DatasetError:
+        sha = None
+    if sha is None:
+        fail(
+            f"dataset {dataset_id} of the result is not here: collect it (ctrlbox grid datasets "
+            f"{file} --only '{cell_id}'), then verify again"
+        )
+    if sha != recorded_sha:
+        fail(
+            f"dataset {dataset_id} has SHA-256 {sha[:12]}…, the result records "
+            f"{recorded_sha[:12]}…: a retraining on other data verifies nothing; collect the "
+            "recorded data again (remove the dataset, then ctrlbox grid datasets), or verify a "
+            "result trained on this data"
+        )
+    recorded_commit = recorded["code"]["git_commit"]
+    head = head_commit()
+    if pv.base_commit(recorded_commit) != head or head == "unknown":
+        what = (
+            f"the result records commit {recorded_commit}, HEAD is {head}"
+            if recorded_commit != "unknown"
+            else f"the result records no commit (HEAD is {head})"
+        )
+        if not allow_other_commit:
+            checkout = (
+                f"check out {pv.base_commit(recorded_commit)} (git checkout "
+                f"{pv.base_commit(recorded_commit)}) and verify again, or "
+                if recorded_commit != "unknown"
+                else ""
+            )
+            fail(f"{what}: {checkout}give --allow-other-commit to retrain with this code")
+        console.print(f"[yellow]note:[/] {what}; retrained with HEAD's code (--allow-other-commit)")
+    if recorded_commit.endswith("+dirty"):
+        console.print(
+            f"[yellow]note:[/] the result was trained from uncommitted changes to "
+            f"{pv.base_commit(recorded_commit)}: HEAD's code may not be the code that trained it"
+        )
+    if changed_code():
+        console.print("[yellow]note:[/] this checkout has uncommitted changes (git status)")
+
+    device = recorded.get("device", "cpu")
+    try:
+        device = resolve_device(device)
+    except ValueError as exc:
+        fail(f"the result was trained on {device}: {exc}")
+    wanted = recorded.get("precision", "fp32")
+    used, note = resolve_precision(wanted, device)
+    if note:
+        console.print(f"[yellow]note:[/] {note}")
+
+    # ---- retrain, in a temporary folder
+    with tempfile.TemporaryDirectory(prefix="ctrlbox-verify-") as tmp:
+        job = CellJob(
+            cell=dict(recorded["cell"]),
+            budget=dict(recorded["budget"]),
+            dataset_id=dataset_id,
+            dataset_sha256=sha,
+            result_path=str(Path(tmp) / f"{cell_id}.json"),
+            checkpoint=str(Path(tmp) / "runs" / cell_id),
+            device=device,
+            precision=used,
+            code=code_version(),
+        )
+        started = time.perf_counter()
+        try:
+            retrained = run_cell(job)
+        except Exception as exc:  # a failed training is one line, not a traceback
+            fail(f"retraining {cell_id} failed: {type(exc).__name__}: {escape(str(exc))}", code=1)
+    console.print(f"retrained in {time.perf_counter() - started:.0f} s")
+
+    # ---- what must be bit-identical
+    out = Console()
+    checks: list[tuple[str, bool, str]] = [
+        ("dataset sha256", True, f"{sha[:16]}… as recorded"),
+    ]
+    file_budget, file_cell = chosen.as_dict(), cell.as_dict()
+    same_budget = recorded["budget"] == file_budget
+    diff_keys = sorted(
+        k
+        for k in set(file_budget) | set(recorded["budget"])
+        if file_budget.get(k) != recorded["budget"].get(k)
+    )
+    checks.append(
+        (
+            "budget",
+            same_budget,
+            "the experiment file's, as recorded"
+            if same_budget
+            else f"the file's differs in {', '.join(diff_keys)}: retrained with the recorded one",
+        )
+    )
+    same_cell = recorded["cell"] == file_cell
+    checks.append(
+        (
+            "cell (model, options, seed)",
+            same_cell,
+            "the experiment file's, as recorded"
+            if same_cell
+            else "the file's differs: retrained with the recorded one",
+        )
+    )
+    same_setting = used == wanted and recorded["code"].get("cpu") == cpu_model()
+    losses = pv.first_difference(pv.first_losses(recorded), pv.first_losses(retrained))
+    n_losses = len(pv.first_losses(recorded))
+    checks.append(
+        (
+            f"first {n_losses} logged losses",
+            losses is None,
+            "" if losses is None else f"differ {losses}",
+        )
+    )
+    for name, ok, what in checks:
+        mark = "[green]identical[/]" if ok else "[yellow]differs[/]"
+        out.print(f"{name}: {mark}" + (f" ({escape(what)})" if what else ""), highlight=False)
+    if losses is not None and not same_setting:
+        out.print(
+            "  (the result was trained on another CPU or precision: its losses may differ in "
+            "the last bits)",
+            highlight=False,
+        )
+
+    # ---- the returns, by the rule
+    out.print(pv.describe_rule(alpha, atol), highlight=False)
+    try:
+        verdict = pv.judge_returns(recorded["returns"], retrained["returns"], alpha, atol)
+    except ValueError as exc:
+        out.print(f"verdict: [red]disagrees[/]: {exc}", highlight=False)
+        raise typer.Exit(1) from None
+    table = Table(title=f"{cell_id}: {verdict.n} evaluation episodes")
+    for col in ("returns", "mean ± std / value"):
+        table.add_column(col)
+    table.add_row("recorded", f"{verdict.recorded_mean:.5f} ± {verdict.recorded_std:.5f}")
+    table.add_row("retrained", f"{verdict.retrained_mean:.5f} ± {verdict.retrained_std:.5f}")
+    table.add_row("mean paired difference", f"{verdict.mean_difference:+.3g}")
+    table.add_row("p-value (paired t-test)", f"{verdict.p_value:.3g}")
+    out.print(table)
+    losses_must_match = losses is not None and same_setting
+    agrees = verdict.agrees and not losses_must_match
+    if verdict.identical:
+        why = "every episode's return is identical to the recorded one"
+    elif verdict.agrees:
+        why = (
+            f"|mean paired difference| {abs(verdict.mean_difference):.3g} <= {atol:g}"
+            if abs(verdict.mean_difference) <= atol
+            else f"p = {verdict.p_value:.3g} >= {alpha:g}: not told from noise"
+        )
+    else:
+        why = (
+            f"|mean paired difference| {abs(verdict.mean_difference):.3g} > {atol:g} and "
+            f"p = {verdict.p_value:.3g} < {alpha:g}"
+        )
+    if verdict.agrees and losses_must_match:
+        why += "; but the losses differ on the same CPU, precision and seed, where they must not"
+    if verdict.low_power:
+        why += f" (only {verdict.n} episodes: the test catches shifts, not noisy differences)"
+    label = "[green]agrees[/]" if agrees else "[red]disagrees[/]"
+    out.print(f"verdict: {cell_id} {label} with its result: {why}", highlight=False)
+    if not agrees:
+        raise typer.Exit(1)

@@ -17,7 +17,12 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
-from ctrlbox.analysis.grid_cells_cli import probe_cmd, rig_cmd, ship_cmd  # on finished cells
+from ctrlbox.analysis.grid_cells_cli import (  # on finished cells
+    probe_cmd,
+    rig_cmd,
+    ship_cmd,
+    verify_cmd,
+)
 from ctrlbox.analysis.grid_options import (
     BudgetOpt,
     FileArg,
@@ -27,6 +32,8 @@ from ctrlbox.analysis.grid_options import (
     RunsOpt,
     load_or_fail,
     load_with_budget,
+    only_flags,
+    select_or_fail,
 )
 from ctrlbox.cli_output import err_console, fail
 from ctrlbox.learned.train import DEFAULT_PRECISION, PRECISIONS
@@ -75,9 +82,7 @@ def datasets_cmd(
         err_console.print(f"  statistics: {stats}")
 
     experiment = load_or_fail(file)
-    keys = list(dict.fromkeys(c.dataset for c in experiment.select(only)))
-    if not keys:
-        fail(f"no cell matches --only {only!r}")
+    keys = list(dict.fromkeys(c.dataset for c in select_or_fail(experiment, only, file)))
     for spec in datasets_in_order(experiment, keys):
         try:
             info = dataset_info(spec.id)
@@ -127,10 +132,20 @@ def run_cmd(
             "precision is otherwise skipped in the other)."
         ),
     ] = False,
+    allow_dirty: Annotated[
+        bool,
+        typer.Option(
+            help="Train although the code has uncommitted changes (results aside); each result "
+            'then records "allow_dirty": true beside its commit\'s +dirty mark.'
+        ),
+    ] = False,
     results: ResultsOpt = Path("analysis/results"),
     runs: RunsOpt = Path("runs/grid"),
 ) -> None:
     """Train and evaluate the experiment's cells; each writes RESULTS/BUDGET/CELL.json.
+
+    A result names the commit of the code that made it: the grid refuses to train code with
+    uncommitted changes (changes to the result folders aside) unless --allow-dirty is given.
 
     A cell whose result exists is skipped; a killed grid resumes each cell at its last epoch.
     Two grids on the same folders share the work: a cell that another one trains is skipped.
@@ -160,22 +175,40 @@ def run_cmd(
     if note:
         err_console.print(f"[yellow]note:[/] {note}")
     experiment, chosen = load_with_budget(file, budget)
-    cells = experiment.select(only)
-    if not cells:
-        fail(f"no cell matches --only {only!r}; see: ctrlbox grid status {file}")
+    cells = select_or_fail(experiment, only, file)
     jobs, skipped, waiting = make_jobs(
-        experiment, cells, chosen, results, runs, device, used, force
+        experiment, cells, chosen, results, runs, device, used, force, allow_dirty
     )
+    collect = f"ctrlbox grid datasets {file}" + (f" {only_flags(only)}" if only else "")
     for dataset_id, held in waiting.items():
         err_console.print(
             f"[yellow]waiting:[/] {len(held)} cells need dataset {dataset_id}, not collected yet "
-            f"(ctrlbox grid datasets {file})"
+            f"({collect})",
+            soft_wrap=True,
+            highlight=False,
         )
     if waiting and not jobs and not skipped:
-        fail(f"no dataset of the selected cells exists yet: run ctrlbox grid datasets {file}")
+        needed = ", ".join(waiting)
+        fail(
+            f"no dataset of the selected cells exists yet ({needed}): collect "
+            f"{'it' if len(waiting) == 1 else 'them'} with {collect}, then run this again",
+            code=2,
+        )
     problem = unwritable_folder(jobs)  # now, not after the first cell has trained
     if problem:
         fail(escape(problem))
+    if jobs and jobs[0].code["git_commit"].endswith("+dirty") and not allow_dirty:
+        from ctrlbox.analysis.grid import SOURCE_ROOT, changed_code
+
+        changed = changed_code()
+        named = ", ".join(changed[:3]) + (f" and {len(changed) - 3} more" if changed[3:] else "")
+        fail(
+            f"the code in {SOURCE_ROOT} has uncommitted changes ({named or 'see git status'}), "
+            f"so no result could name the commit that made it; nothing was trained: commit "
+            f"them or set them aside (git stash), or give --allow-dirty to train anyway (each "
+            f'result then records "allow_dirty": true)',
+            code=2,
+        )
     cores = os.cpu_count() or 1
     if workers > cores and not ray_address and len(jobs) > cores:
         err_console.print(
@@ -220,19 +253,19 @@ def run_cmd(
         raise typer.Exit(143 if terminated_by else 130) from None
     except EngineError as exc:
         fail(escape(str(exc)))
-    _summary(rows, time.perf_counter() - started)
+    _summary(rows, time.perf_counter() - started, chosen.eval_episodes)
     if any(r[1] == "failed" for r in rows):
         raise typer.Exit(1)
 
 
-def _summary(rows: list[tuple[str, str, str, str]], wall: float) -> None:
+def _summary(rows: list[tuple[str, str, str, str]], wall: float, episodes: int) -> None:
     from rich.table import Table
 
     if not rows:
         err_console.print("nothing to run: every selected cell has its result")
         return
     table = Table(title=f"grid run: {len(rows)} cells in {wall:.0f} s")
-    for col in ("cell", "state", "return (30 ep.)", "train CPU"):
+    for col in ("cell", "state", f"return ({episodes} ep.)", "train CPU"):
         table.add_column(col, overflow="fold")
     for row in rows:
         table.add_row(*row)
@@ -265,7 +298,7 @@ def status_cmd(
     from ctrlbox.analysis.grid import cell_state
 
     experiment, chosen = load_with_budget(file, budget)
-    cells = experiment.select(only)
+    cells = select_or_fail(experiment, only, file)
 
     damaged: dict[str, list[str]] = {}  # cell id -> what is wrong with its result files
 
@@ -351,3 +384,4 @@ def status_cmd(
 grid.command("probe")(probe_cmd)
 grid.command("rig")(rig_cmd)
 grid.command("ship")(ship_cmd)
+grid.command("verify")(verify_cmd)

@@ -18,9 +18,26 @@ ResultsOpt = Annotated[
 RunsOpt = Annotated[Path, typer.Option(help="Folder of the cells' checkpoints (not committed).")]
 BudgetOpt = Annotated[str, typer.Option(help="Budget of the experiment file: quick, cpu, paper.")]
 OnlyOpt = Annotated[
-    str | None,
-    typer.Option(help="Only cells whose id or table matches (glob or substring), e.g. expert."),
+    list[str] | None,
+    typer.Option(
+        metavar="PATTERN",
+        help="Only cells whose id or table matches (glob or substring), e.g. expert; repeat it "
+        "for the cells that match any of them.",
+    ),
 ]
+
+
+def only_flags(only: list[str] | None) -> str:
+    """``--only 'A' --only 'B'``: the flags that select what ``only`` selects, quoted for a
+    shell (empty for None)."""
+    import shlex
+
+    return " ".join(f"--only {shlex.quote(p)}" for p in only or ())
+
+
+def shown_only(only: list[str] | None) -> str:
+    """The patterns of ``--only`` for a message: ``'A'``, or ``'A' or 'B'``."""
+    return " or ".join(repr(p) for p in only or ()) or "(none)"
 
 
 def _check_precision(value: str) -> str:
@@ -55,3 +72,15 @@ def load_with_budget(path: Path, budget: str):  # -> (Experiment, Budget)
         return experiment, experiment.budget(budget)
     except ExperimentError as exc:
         fail(str(exc))
+
+
+def select_or_fail(experiment, only: list[str] | None, file: Path) -> list:  # -> list[Cell]
+    """The cells ``--only`` selects; none is an error that names the tables there are."""
+    cells = experiment.select(only)
+    if not cells:
+        tables = ", ".join(dict.fromkeys(c.table for c in experiment.cells)) or "none"
+        fail(
+            f"no cell matches --only {shown_only(only)}; tables: {tables}, or a glob over the "
+            f"cell ids (ctrlbox grid status {file} lists them)"
+        )
+    return cells

@@ -73,6 +73,7 @@ def run_grid(exp: Path, tmp_path: Path, *extra: str, name: str = "results"):
         str(tmp_path / name),
         "--runs",
         str(tmp_path / f"runs-{name}"),
+        "--allow-dirty",  # the tests run on a checkout with uncommitted changes too
         *extra,
         timeout=600,
     )
@@ -185,6 +186,8 @@ def test_a_grid_runs_writes_results_and_skips_them_next_time(minari, tmp_path):
     exp = experiment_file(tmp_path, GRID_2)
     out = run_grid(exp, tmp_path, "--workers", "2")
     assert out.returncode == 0, out.stderr
+    # the summary's return column counts the budget's episodes (2), not the paper's 30
+    assert "return (2 ep.)" in out.stderr and "30 ep." not in out.stderr
     results = results_of(tmp_path / "results")
     assert set(results) == {
         "tiny.dlstm-K=4-hidden=16-n_layer=1.paper.s0",
@@ -262,6 +265,7 @@ def test_a_grid_killed_mid_cell_leaves_no_result_and_resumes_where_it_stopped(mi
         str(tmp_path / "results"),
         "--runs",
         str(tmp_path / "runs-results"),
+        "--allow-dirty",
     )
     proc = subprocess.Popen(
         cmd,
@@ -309,10 +313,15 @@ def test_cells_whose_dataset_is_missing_wait_and_are_named(minari, tmp_path):
     exp = experiment_file(tmp_path, body)
     out = run_grid(exp, tmp_path, "--only", "later")
     assert out.returncode == 2
-    assert "run ctrlbox grid datasets" in out.stderr
+    (error,) = [line for line in out.stderr.splitlines() if line.startswith("error:")]
+    # the hint names the dataset, and the datasets line that collects it alone
+    assert "ctrlbox/stabilize/not-yet-v0" in error
+    assert f"ctrlbox grid datasets {exp} --only later," in error
+    assert "Traceback" not in out.stderr
     dry = ctrlbox("grid", "datasets", str(exp), "--only", "later", "--dry-run")
     assert dry.returncode == 0
     assert "collect --task stabilize --behavior pd --name not-yet" in " ".join(dry.stderr.split())
+    assert "tiny" not in dry.stderr  # the dataset that exists is not among them
 
 
 def test_a_rig_row_runs_a_cell_checkpoint_through_the_emulator(minari, tmp_path):
@@ -352,4 +361,9 @@ def test_a_rig_row_runs_a_cell_checkpoint_through_the_emulator(minari, tmp_path)
     again = rig(2)
     assert again.returncode == 0, again.stderr
     assert "done already: BC stabilization after 2 s, seed 0 (2 ep.)" in again.stderr
+    # and it says in one line that everything selected is done
+    assert again.stderr.strip().splitlines()[-1] == (
+        "done already: all 1 selected rows and seeds have results of at least 2 episodes "
+        "(--force runs them again)"
+    )
     assert json.loads(row.read_text()) == result

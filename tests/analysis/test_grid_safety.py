@@ -46,7 +46,7 @@ class Grid:
         self.stderr_path = tmp_path / "grid.stderr"
         cmd = ctrlbox_command(
             "grid", "run", str(self.exp), "--budget", "quick",
-            "--results", str(self.results), "--runs", str(self.runs), *extra,
+            "--results", str(self.results), "--runs", str(self.runs), "--allow-dirty", *extra,
         )  # fmt: skip
         with open(self.stderr_path, "w") as err:
             self.proc = subprocess.Popen(
