@@ -8,7 +8,7 @@ import os
 import signal
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from enum import StrEnum
 from typing import NoReturn
 
@@ -105,6 +105,76 @@ def exit_on_sigterm() -> list[int]:
 
 PROGRESS_STEP_PERCENT = 10  # off a terminal, a line each time this much more is done
 PROGRESS_QUIET_S = 5.0  # ... once the work has taken this long (short jobs print nothing)
+# Off a terminal, a bar given ``every_s`` also prints a line when this long passed since the last
+# one; CTRLBOX_PROGRESS_EVERY_S sets it for every such bar (e.g. 60 for a sparser log).
+PROGRESS_EVERY_ENV = "CTRLBOX_PROGRESS_EVERY_S"
+
+
+def duration(seconds: float) -> str:
+    """``seconds`` as a person reads them: ``42 s``, ``7 min 05 s``, ``2 h 03 min``."""
+    if not math.isfinite(seconds):
+        return "?"
+    s = max(0, round(seconds))
+    if s < 60:
+        return f"{s} s"
+    if s < 3600:
+        return f"{s // 60} min {s % 60:02d} s"
+    return f"{s // 3600} h {s % 3600 // 60:02d} min"
+
+
+class _Pace:
+    """Rate and time left of a job of ``total`` units, measured from its first update (a resumed
+    job counts only what it does now); with ``part`` = (name, size), also where in its current
+    part (an epoch) the job is and that part's time left, at the rate measured since it began."""
+
+    def __init__(self, total: int, rate: str | None, part: tuple[str, int] | None) -> None:
+        self.total, self.unit, self.part = total, rate, part
+        self.t0 = 0.0
+        self.n0: int | None = None  # units done at the first update
+        self.index = -1  # the part the last update was in
+        self.part_t0, self.part_n0 = 0.0, 0
+
+    def update(self, completed: int, now: float) -> None:
+        if self.n0 is None:
+            self.t0, self.n0 = now, completed
+        if self.part:
+            index = max(0, completed - 1) // max(self.part[1], 1)
+            if index != self.index:  # a part begins: its pace is measured from here
+                self.index, self.part_t0, self.part_n0 = index, now, completed
+
+    def pieces(self, completed: int, now: float) -> tuple[list[str], list[str]]:
+        """(where and how fast, time left): ``["epoch 1/2 at 312/3000", "6.1 steps/s"]`` and
+        ``["epoch ~7 min 40 s left", "run ~25 min 10 s left"]``; a piece not yet measurable is
+        left out."""
+        if self.n0 is None:
+            return [], []
+        done = completed - self.n0
+        rate = done / (now - self.t0) if now > self.t0 and done > 0 else 0.0
+        where, left = [], []
+        part_rate = rate
+        if self.part:
+            name, size = self.part
+            parts = -(-self.total // max(size, 1))
+            where.append(
+                f"{name} {self.index + 1}/{parts} at {completed - self.index * size}/{size}"
+            )
+            part_done = completed - self.part_n0
+            if now > self.part_t0 and part_done > 0:
+                part_rate = part_done / (now - self.part_t0)
+        if self.unit and part_rate > 0:
+            where.append(f"{part_rate:.3g} {self.unit}/s")
+        if self.part and part_rate > 0:
+            name, size = self.part
+            end = min((self.index + 1) * size, self.total)
+            left.append(f"{name} ~{duration((end - completed) / part_rate)} left")
+            if self.total > size:
+                # the rate over the whole job so far: it holds the pauses between parts (an
+                # epoch's evaluation) once there were some
+                whole = rate if self.index > 0 and rate > 0 else part_rate
+                left.append(f"run ~{duration((self.total - completed) / whole)} left")
+        elif rate > 0:
+            left.append(f"~{duration((self.total - completed) / rate)} left")
+        return where, left
 
 
 @contextmanager
@@ -115,6 +185,9 @@ def progress_bar(
     *,
     fields: dict[str, str] | None = None,
     transient: bool = True,
+    every_s: float | None = None,
+    rate: str | None = None,
+    part: tuple[str, int] | None = None,
 ) -> Iterator[Callable[..., None]]:
     """A rich progress bar on stderr; yields ``update(n, **fields)``.
 
@@ -122,15 +195,31 @@ def progress_bar(
     set through ``update(n, loss=...)``. Off a terminal (a log, a pipe) there is no bar but a
     line per 10 % once the work has run for 5 s, so a log shows a long job is alive. Used by
     `run`, `eval`, `collect` and `train`.
+
+    Optional, for long jobs: ``every_s`` adds, off a terminal, a line whenever that long passed
+    since the last one (``$CTRLBOX_PROGRESS_EVERY_S`` overrides it); ``rate`` names the unit whose
+    speed is shown (``"steps"``: ``6.1 steps/s``); ``part`` = (name, size) says which part the job
+    is in and the time left of it and of the whole, e.g. ``("epoch", 3000)``. With any of them a
+    line reads ``training: 12% (720/6000), epoch 1/2 at 720/3000, loss 0.0123, 6.1 steps/s,
+    2 min 00 s, epoch ~6 min 20 s left, run ~15 min 40 s left``.
     """
     from rich import progress as rp
 
     fields = fields or {}
+    paced = every_s is not None or rate is not None or part is not None
+    if every_s is not None and os.environ.get(PROGRESS_EVERY_ENV):
+        with suppress(ValueError):  # a wrong value leaves the caller's
+            every_s = max(0.0, float(os.environ[PROGRESS_EVERY_ENV]))
     if show and not err_console.is_terminal:
-        yield _progress_lines(label, total, fields)
+        if paced:
+            yield _paced_lines(label, total, fields, every_s, _Pace(total, rate, part))
+        else:
+            yield _progress_lines(label, total, fields)
         return
     columns = [rp.TextColumn(label), rp.BarColumn(), rp.MofNCompleteColumn()]
     columns += [rp.TextColumn(f"{k} {{task.fields[{k}]:{fmt}}}") for k, fmt in fields.items()]
+    if paced:
+        columns.append(rp.TextColumn("{task.fields[_pace]}"))
     columns += [rp.TimeElapsedColumn(), rp.TimeRemainingColumn()]
     progress = rp.Progress(
         *columns,
@@ -138,9 +227,59 @@ def progress_bar(
         transient=transient,
         disable=not show,
     )
-    bar = progress.add_task(label, total=total, **{k: float("nan") for k in fields})
+    initial = {k: float("nan") for k in fields}
+    if paced:
+        initial["_pace"] = ""
+    bar = progress.add_task(label, total=total, **initial)
     with progress:
-        yield lambda completed, **values: progress.update(bar, completed=completed, **values)
+        if not paced:
+            yield lambda completed, **values: progress.update(bar, completed=completed, **values)
+            return
+        pace = _Pace(total, rate, part)
+
+        def update(completed: int, **values: float) -> None:
+            now = time.monotonic()
+            pace.update(completed, now)
+            where, left = pace.pieces(completed, now)
+            # rich's own columns give the elapsed time and the run's time left
+            text = ", ".join(where + [t for t in left if not t.startswith(("run ", "~"))])
+            progress.update(bar, completed=completed, _pace=text, **values)
+
+        yield update
+
+
+def _paced_lines(
+    label: str,
+    total: int,
+    fields: dict[str, str],
+    every_s: float | None,
+    pace: _Pace,
+) -> Callable[..., None]:
+    started = time.monotonic()
+    quiet = PROGRESS_QUIET_S if every_s is None else min(PROGRESS_QUIET_S, every_s)
+    printed = [0, started]  # the last percentage step printed, and when a line was printed
+
+    def update(completed: int, **values: float) -> None:
+        now = time.monotonic()
+        if pace.n0 is None:  # the work begins: what came before (loading) is not its pace
+            printed[1] = now
+        pace.update(completed, now)
+        elapsed = now - started
+        percent = 100 * completed // max(total, 1)
+        step = percent - percent % PROGRESS_STEP_PERCENT
+        due = step > printed[0] or (every_s is not None and now - printed[1] >= every_s)
+        if elapsed < quiet or not due:
+            return
+        where, left = pace.pieces(completed, now)
+        if not left:  # no rate measured yet
+            return
+        printed[0], printed[1] = max(printed[0], step), now
+        extra = [f"{k} {values[k]:{fmt}}" for k, fmt in fields.items() if k in values]
+        parts = [f"{label}: {percent}% ({completed}/{total})", *where, *extra]
+        parts += [duration(elapsed), *left]
+        err_console.print(", ".join(parts), highlight=False)
+
+    return update
 
 
 def _progress_lines(label: str, total: int, fields: dict[str, str]) -> Callable[..., None]:

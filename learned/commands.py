@@ -10,10 +10,11 @@ import json
 import signal
 import sys
 import tempfile
+import textwrap
 import time
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, NoReturn
 
 import typer
 
@@ -190,6 +191,7 @@ def collect(
                     )
             extra["collect_cpu_s"] = round(time.process_time() - cpu0, 1)
             extra["collect_wall_s"] = round(time.perf_counter() - wall0, 1)
+            out.print(f"writing {len(data)} episodes to {dataset_id} ...", highlight=False)
             try:
                 path = write_dataset(
                     dataset_id,
@@ -200,13 +202,14 @@ def collect(
                     extra,
                     overwrite=overwrite,
                     attachments=attachments,
+                    show_progress=True,
                 )
             except DatasetError as exc:
                 fail(str(exc))
     except (KeyboardInterrupt, RuntimeError):
         if not interrupted:
             raise
-        fail(f"interrupted: nothing was written ({dataset_id} was not created)", code=130)
+        _exit_now(130, f"interrupted: nothing was written ({dataset_id} was not created)")
     meta = dataset_info(dataset_id)
     summary = {"id": dataset_id, "path": str(path), "cpu_s": extra["collect_cpu_s"]}
     summary.update({k: meta[k] for k in ("task", "behavior", "quality", "episodes", "steps")})
@@ -218,6 +221,24 @@ def collect(
     )
     if json_out:
         sys.stdout.write(json.dumps(summary) + "\n")
+
+
+def _exit_now(code: int, message: str) -> NoReturn:
+    """Print the one-line error and end the process at once.
+
+    After PPO the interpreter's own shutdown (torch's and stable-baselines3's objects torn down)
+    takes seconds (4 to 6 s measured on the 2-core VM, under load): a Ctrl-C must stop the
+    command now. Nothing is left to clean up here: the temporary folders were removed when their
+    blocks ended, and the dataset is only ever renamed into place whole.
+    """
+    import os
+
+    from ctrlbox.cli_output import err_console
+
+    err_console.print(f"[bold red]error:[/] {message}", soft_wrap=True)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def _ppo_config(task: str, n_envs: int, options: list[str] | None) -> Any:
@@ -287,17 +308,19 @@ def datasets(
         table.add_column("quality")
     for col in ("episodes", "steps", "return (mean ± std)" if wide else "return", "TQ"):
         table.add_column(col, justify="right", no_wrap=True)
+    id_width = max(24, *(len(r.id) for r in rows))
     for r in rows:
         if r.error:
             labels, numbers = [f"[red]{r.error}[/]", ""], ["", "", "", ""]
         else:
-            labels = [r.behavior, r.quality]
+            labels = [r.behavior_label, r.quality]
             ret = f"{r.return_mean:.3f} ± {r.return_std:.3f}"
             numbers = [str(r.episodes), str(r.steps), ret, f"{r.tq:.3f}"]
         if wide:
             table.add_row(r.id, *labels, *numbers)
-        else:
-            table.add_row(f"{r.id}\n[dim]{', '.join(filter(None, labels))}[/]", *numbers)
+        else:  # the labels wrap to the ids' width: a long one must not widen the column
+            under = textwrap.fill(", ".join(filter(None, labels)), id_width, break_on_hyphens=False)
+            table.add_row(f"{r.id}\n[dim]{under}[/]", *numbers)
     console.print(table)
 
 

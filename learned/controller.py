@@ -176,9 +176,14 @@ class LearnedController(StreamingStep, ControllerBase):
             else:
                 path = str(Path(checkpoint) / "policy.onnx")
             if not Path(path).exists():
+                where = (  # a shipped policy's export goes to the user's cache, found there
+                    "; -o runtime=onnx finds it there, or point -o onnx_path=FILE at one elsewhere"
+                    if self._shipped is not None and not opts.onnx_path
+                    else ""
+                )
                 raise ControllerError(
                     f"no ONNX model at {path}: export one with "
-                    f"`ctrlbox export --checkpoint {source} --onnx {path}`"
+                    f"`ctrlbox export --checkpoint {source} --onnx {path}`{where}"
                 )
             self._onnx = OnnxPolicy(path)
             if self._onnx.weights_sha256 != sha:

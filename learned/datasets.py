@@ -122,13 +122,14 @@ def write_dataset(
     overwrite: bool = False,
     attachments: Mapping[str, Path] | None = None,
     description: str | None = None,
+    show_progress: bool = False,
 ) -> Path:
     """Write ``episodes`` of ``task`` as Minari dataset ``dataset_id`` and return its folder.
 
     ``episodes`` are the loop's :class:`EpisodeResult` or dicts with the keys of the module's
     table. ``extra_metadata`` (JSON-ready) joins the ctrlbox metadata; ``attachments`` are folders
     copied into the dataset folder under the given names (e.g. the behaviour policy). An existing
-    id is refused unless ``overwrite``.
+    id is refused unless ``overwrite``. ``show_progress`` shows the writing's progress on stderr.
     """
     spec = get_task(task)
     if quality not in QUALITIES:
@@ -163,7 +164,7 @@ def write_dataset(
     }
     tmp_root = Path(tempfile.mkdtemp(prefix=_TMP_PREFIX, dir=root))
     try:
-        built = _build(tmp_root, dataset_id, checked, meta, description)
+        built = _build(tmp_root, dataset_id, checked, meta, description, show_progress)
         for name, folder in (attachments or {}).items():
             shutil.copytree(folder, built / name)
         if namespace is not None:
@@ -181,9 +182,21 @@ def _build(
     episodes: list[dict[str, Any]],
     meta: dict[str, Any],
     description: str | None,
+    show_progress: bool = False,
 ) -> Path:
+    """Write the dataset under ``tmp_root``, an episode at a time, and read it back.
+
+    Minari's own writer re-measures the whole folder after every episode (``get_size`` walks
+    every file): quadratic, 100 of the 107 s that 500 InvertedPendulum episodes took. The size is
+    measured once at the end instead, and the episodes go in one by one behind a progress bar.
+    """
+    from unittest import mock
+
     import minari
     from minari.data_collector.episode_buffer import EpisodeBuffer
+    from minari.dataset.minari_storage import MinariStorage
+
+    from ctrlbox.cli_output import progress_bar
 
     buffers = [
         EpisodeBuffer(
@@ -198,28 +211,69 @@ def _build(
         for i, ep in enumerate(episodes)
     ]
     env_id = meta["env_id"]
-    with _minari_root(tmp_root), warnings.catch_warnings():
+    real_size = MinariStorage.get_size
+    with (
+        _minari_root(tmp_root),
+        warnings.catch_warnings(),
+        mock.patch.object(MinariStorage, "get_size", lambda self: 0.0),
+        progress_bar("writing episodes", len(buffers), show_progress, every_s=10.0) as done,
+    ):
         warnings.simplefilter("ignore", UserWarning)  # Minari's nags about missing emails
         dataset = minari.create_dataset_from_buffers(
             dataset_id,
-            buffers,
+            buffers[:1],
             env=env_id,
             eval_env=env_id,
             algorithm_name=meta["behavior"],
             author="ctrlbox",
             code_permalink=f"ctrlbox {meta['ctrlbox_version']} (ctrlbox.learned.collect)",
-            description=description
-            or f"{meta['quality']} data of {meta['behavior']} on the ctrlbox task {meta['task']} "
-            f"({env_id})",
+            description=description or describe(meta),
             data_format=DATA_FORMAT,
         )
-        dataset.storage.update_metadata({METADATA_KEY: meta})
+        done(1)
+        for i, buffer in enumerate(buffers[1:], start=2):
+            dataset.storage.update_episodes([buffer])
+            done(i)
+        size = real_size(dataset.storage)
+        dataset.storage.update_metadata({METADATA_KEY: meta, "dataset_size": size})
     built = tmp_root / dataset_id
+    if show_progress:
+        from ctrlbox.cli_output import err_console
+
+        err_console.print("reading it back, then moving it into place ...", highlight=False)
     # Read it back before it becomes visible: the counts must match what was handed over.
     stored = _open(built / "data", dataset_id)
     if stored.total_episodes != len(episodes) or stored.total_steps != meta["steps"]:
         raise DatasetError(f"dataset {dataset_id} did not read back whole")
     return built
+
+
+def _noise(meta: Mapping[str, Any]) -> float:
+    noise = meta.get("action_noise")
+    ok = isinstance(noise, int | float) and not isinstance(noise, bool) and noise == noise
+    return float(noise) if ok else 0.0
+
+
+def behavior_label(meta: Mapping[str, Any]) -> str:
+    """What made the data, noise included: ``lqr``, ``lqr with 0.5 V action noise``, ``lqr with
+    0.5 V action noise (intended labels)`` (the actions are the expert's before the noise)."""
+    label = str(meta.get("behavior", "?"))
+    noise = _noise(meta)
+    if noise > 0:
+        label += f" with {noise:g} V action noise"
+        if meta.get("action_labels") == "intended":
+            label += " (intended labels)"
+    return label
+
+
+def describe(meta: Mapping[str, Any]) -> str:
+    """The Minari description of a dataset: quality, behaviour with its noise, task, env."""
+    quality = str(meta.get("quality", ""))
+    what = "data" if quality == "expert" and _noise(meta) > 0 else f"{quality} data"
+    return (
+        f"{what} of {behavior_label(meta)} on the ctrlbox task {meta.get('task')} "
+        f"({meta.get('env_id')})"
+    )
 
 
 def _ensure_namespace(namespace: str) -> None:
@@ -349,6 +403,13 @@ class DatasetRow:
     tq: float = float("nan")
     path: str = ""
     error: str | None = None
+    action_noise: float = 0.0  # V, of the classical collectors' command noise
+    action_labels: str = ""  # with noise: applied or intended
+
+    @property
+    def behavior_label(self) -> str:
+        """The behaviour with its noise, e.g. ``lqr with 0.5 V action noise``."""
+        return behavior_label(self.as_dict())
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -380,6 +441,8 @@ def list_datasets() -> list[DatasetRow]:
                     return_std=float(np.std(returns)),
                     tq=trajectory_quality(returns),
                     path=str(path),
+                    action_noise=_noise(meta),
+                    action_labels=str(meta.get("action_labels", "")),
                 )
             )
         except (OSError, ValueError, KeyError, TypeError) as exc:

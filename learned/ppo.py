@@ -24,6 +24,8 @@ from ctrlbox.learned.collect import rollout
 from ctrlbox.results import EpisodeResult
 from ctrlbox.tasks import Task, get_task
 
+PROGRESS_EVERY_S = 10.0  # off a terminal, a line of PPO's progress at most this often
+
 
 class PolicyController:
     """A stable-baselines3 policy as a ctrlbox controller: controller input → the task's
@@ -298,7 +300,9 @@ def train_ppo(
     wall, cpu = time.perf_counter(), time.process_time()
     per_rollout = cfg.n_steps * cfg.n_envs
     planned = -(-total_timesteps // per_rollout) * per_rollout  # whole rollouts
-    with progress_bar("PPO timesteps", planned, show_progress) as set_done:
+    with progress_bar(
+        "PPO timesteps", planned, show_progress, every_s=PROGRESS_EVERY_S, rate="steps"
+    ) as set_done:
         recorder = _replay_recorder(spec, set_done)
         model.learn(total_timesteps=total_timesteps, callback=CallbackList([recorder]))
     env.close()

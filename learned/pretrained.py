@@ -177,6 +177,17 @@ def inside_shipped_set(path: Path) -> bool:
     return True
 
 
+# A return below this fails the task: the report's line (ctrlbox.analysis.stats.FAILS) under
+# which a run has fallen, or never swung up, in most of its episodes (the best hold ~6.0).
+FAILS_BELOW = 3.0
+
+
+def fails_task(entry: dict[str, Any]) -> bool:
+    """Whether a shipped policy's indexed return is below :data:`FAILS_BELOW`."""
+    value = entry.get("return_mean")
+    return isinstance(value, int | float) and value < FAILS_BELOW
+
+
 def ship(
     name: str, checkpoint: Path, summary: dict[str, Any], folder: Path | None = None
 ) -> dict[str, Any]:
@@ -232,33 +243,63 @@ def pretrained(
     """
     import sys
 
-    from rich.console import Console
     from rich.table import Table
 
-    from ctrlbox.cli_output import fail
+    from ctrlbox.cli_output import fail, make_console
 
     try:
         entries = index()
     except PretrainedError as exc:
         fail(str(exc))
     if json_out:
-        sys.stdout.write(json.dumps(entries) + "\n")
+        marked = [{**e, "fails_task": fails_task(e)} for e in entries]
+        sys.stdout.write(json.dumps(marked) + "\n")
         return
-    console = Console()
+    console = make_console()
     if not entries:
         console.print("no shipped policies in this install (build them with `make pretrained`)")
         return
-    table = Table(title="shipped policies (--checkpoint pretrained:NAME)")
-    for col in ("name", "task", "model", "dataset", "budget", "return (30 ep.)"):
-        table.add_column(col, no_wrap=col == "name")
-    for e in entries:
-        table.add_row(
+    rows = [
+        (
             e["name"],
             e["task"],
             e["model"],
             str(e.get("dataset", "—")),
             f"{e.get('steps', '?')} steps, {e.get('precision', 'fp32')}",
             f"{e.get('return_mean', float('nan')):.3f} ± {e.get('return_std', float('nan')):.3f}",
+            "fails its task" if fails_task(e) else "",
         )
+        for e in entries
+    ]
+    failing = any(row[-1] for row in rows)
+    heads = ("name", "task", "model", "dataset", "budget", "return (30 ep.)", "note")
+    count = len(heads) if failing else len(heads) - 1
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(heads[:count])]
+    title = "shipped policies (--checkpoint pretrained:NAME)"
+    # The name and the dataset id are what a user types next: never cut. Where the full table
+    # does not fit, the dataset goes on a line under the name (which holds task and model).
+    if console.width >= sum(widths) + 3 * count + 1:
+        table = Table(title=title)
+        for head in heads[:count]:
+            table.add_column(head, no_wrap=head in ("name", "dataset", "note"))
+        for row in rows:
+            cells = list(row[:count])
+            if cells[-1] == "fails its task":
+                cells[-1] = "[red]fails its task[/]"
+            table.add_row(*cells)
+    else:
+        table = Table(title=title, box=None, pad_edge=False, header_style="bold underline")
+        table.add_column("name / dataset", no_wrap=True)
+        table.add_column("budget")
+        table.add_column("return (30 ep.)", no_wrap=True)
+        for name, _, _, dataset, budget, ret, note in rows:
+            budget = budget.replace(", ", "\n")
+            ret += "\n[red]fails its task[/]" if note else ""
+            table.add_row(f"{name}\n[dim]{dataset}[/]", budget, ret)
     console.print(table)
+    if failing:
+        console.print(
+            f"fails its task: a return below {FAILS_BELOW:.1f}, the line under which the report "
+            "counts a run as fallen (or never swung up) in most episodes; shipped as trained"
+        )
     console.print("a learned controller given no --checkpoint runs the one of its --task")

@@ -124,10 +124,12 @@ def train(
     on_step: Callable[[int, float], None] | None = None,
     on_epoch: Callable[[dict], None] | None = None,
     eval_batch_size: int | None = None,
+    on_eval: Callable[[int], None] | None = None,
 ) -> list[dict]:
     """Train, evaluate after each epoch, checkpoint; return the learning curve (one row an epoch).
 
-    ``on_step(step, loss)`` and ``on_epoch(row)`` report progress (the CLI's progress bar).
+    ``on_step(step, loss)`` and ``on_epoch(row)`` report progress (the CLI's progress bar);
+    ``on_eval(epoch)`` is called when an epoch's steps are done and its evaluation begins.
     ``eval_batch_size`` episodes are simulated at once (default: all of them); 1 evaluates one
     episode a forward pass, as the released code did. Each row keeps the episode returns.
     """
@@ -227,6 +229,8 @@ def train(
         model.eval()
         save_checkpoint(out, model.cpu(), model_cfg, meta_now(), training_state=training_state())
         model.to(device)
+        if on_eval is not None:
+            on_eval(epoch + 1)
         eval_started = time.perf_counter()
         returns = evaluate_checkpoint(  # a DLSTM in the paper's window mode, not streaming
             out,

@@ -36,8 +36,10 @@ HELP = {
     "batch_size": "Batch size (0: the paper's, 64 / BC 128).",
     "lr": "AdamW learning rate.",
     "weight_decay": "AdamW weight decay.",
-    "warmup_steps": "Linear learning-rate warm-up, steps (the DT recipe's 10000). A budget "
-    "shorter than the warm-up never reaches the full rate: for 6000 steps, 1000 is a good choice.",
+    "warmup_steps": "Linear learning-rate warm-up, steps. The default is the DT recipe's 10000, "
+    "made for the paper's 40 epochs: a budget shorter than the warm-up never reaches the full "
+    "rate, so for the default 2 epochs (6000 steps) pass 1000, as README's runs and the grid's "
+    "cpu budget do.",
     "grad_clip": "Gradient norm clipping.",
     "seed": "Seed of weights and sampling.",
     "device": "auto, cpu or cuda.",
@@ -47,6 +49,9 @@ HELP = {
     "return_scale": "Returns-to-go are divided by this (0: the task's, Furuta 1, gym tasks 100).",
     "model_options": "Model config KEY=VALUE, e.g. timestep_init=0.02 (repeatable).",
 }
+
+# Off a terminal (a log), a progress line at most this often, and at each 10 % of the run.
+PROGRESS_EVERY_S = 10.0
 
 # (low, high, low_open) of numbers; a tuple of strings for choices. A number without a rule is
 # still checked for being finite.
@@ -241,10 +246,32 @@ def _train(**values: Any) -> None:
             f"({row['steps_per_second']:.0f} steps/s)"
         )
 
+    def on_eval(epoch: int) -> None:
+        err_console.print(
+            f"epoch {epoch}: checkpoint written; evaluating {cfg.eval_episodes} episodes ..."
+        )
+
+    err_console.print(
+        f"training {cfg.model} on {cfg.dataset}: {cfg.epochs} epochs of {cfg.steps_per_epoch} "
+        f"steps on {device}; loading the dataset ...",
+        highlight=False,
+    )
     try:
-        with progress_bar("training", budget, fields={"loss": ".4f"}, transient=False) as bar:
+        with progress_bar(
+            "training",
+            budget,
+            fields={"loss": ".4f"},
+            transient=False,
+            every_s=PROGRESS_EVERY_S,
+            rate="steps",
+            part=("epoch", cfg.steps_per_epoch),
+        ) as bar:
             curve = run_training(
-                cfg, resume=resume, on_step=lambda n, loss: bar(n, loss=loss), on_epoch=on_epoch
+                cfg,
+                resume=resume,
+                on_step=lambda n, loss: bar(n, loss=loss),
+                on_epoch=on_epoch,
+                on_eval=on_eval,
             )
     except KeyboardInterrupt:
         fail(f"interrupted: {_resume_hint(out)}", code=130)
@@ -300,8 +327,13 @@ def _build_train() -> Any:
     train.__annotations__ = {**annotations, "return": None}
     train.__doc__ = """Train a DT, DLSTM or BC policy offline; checkpoint and evaluate each epoch.
 
-    Every option is a field of TrainConfig with its default.
-    Example: ctrlbox train --model dlstm --dataset ctrlbox/stabilize/lqr-v0 --out runs/dlstm
+    Every option is a field of TrainConfig with its default. Example, on the dataset that
+    README's `ctrlbox collect --task stabilize --behavior lqr --action-noise 0.5 --episodes 200
+    --name lqr-noisy` makes:
+
+    \b
+    ctrlbox train --model dlstm --dataset ctrlbox/stabilize/lqr-noisy-v0 --warmup-steps 1000 \\
+        --out runs/dlstm
     """
     return train
 

@@ -249,3 +249,54 @@ def test_commands_collect_and_list(tmp_path):
         assert "ctrlbox/stabilize/lqr-test-v0" in res.output and "…" not in res.output
         assert f"{summary['tq']:.3f}" in res.output and "lqr" in res.output
         assert max(len(line) for line in res.output.splitlines()) <= int(columns)
+
+
+def test_a_noisy_dataset_is_described_with_its_noise_not_as_expert_data():
+    rng = np.random.default_rng(7)
+    noisy = {"action_noise": 0.5, "action_labels": "applied"}
+    eps = [fake_episode(rng, 5), fake_episode(rng, 6)]
+    ds.write_dataset("ctrlbox/stabilize/noisy-v0", eps, "stabilize", "lqr", "expert", noisy)
+    intended = {"action_noise": 0.5, "action_labels": "intended"}
+    ds.write_dataset("ctrlbox/stabilize/dart-v0", eps, "stabilize", "lqr", "expert", intended)
+    ds.write_dataset("ctrlbox/stabilize/clean-v0", eps, "stabilize", "lqr", "expert")
+    described = {
+        dataset_id: minari.load_dataset(dataset_id).storage.metadata["description"]
+        for dataset_id in ("ctrlbox/stabilize/noisy-v0", "ctrlbox/stabilize/dart-v0")
+    }
+    assert described["ctrlbox/stabilize/noisy-v0"].startswith("data of lqr with 0.5 V action noise")
+    assert "expert" not in described["ctrlbox/stabilize/noisy-v0"]
+    assert "(intended labels)" in described["ctrlbox/stabilize/dart-v0"]
+    clean = minari.load_dataset("ctrlbox/stabilize/clean-v0").storage.metadata["description"]
+    assert clean.startswith("expert data of lqr on the ctrlbox task stabilize")
+    rows = {row.id: row for row in ds.list_datasets()}
+    assert rows["ctrlbox/stabilize/noisy-v0"].behavior == "lqr"  # the registered name stays
+    assert rows["ctrlbox/stabilize/noisy-v0"].behavior_label == "lqr with 0.5 V action noise"
+    assert rows["ctrlbox/stabilize/clean-v0"].behavior_label == "lqr"
+    app = typer.Typer()
+    app.command(name="collect")(collect)
+    app.command(name="datasets")(datasets)
+    for columns in ("80", "200"):
+        res = CliRunner().invoke(app, ["datasets"], env={"COLUMNS": columns})
+        assert res.exit_code == 0, res.output
+        words = " ".join(res.output.split())  # a narrow table wraps the label under the id
+        assert "lqr with 0.5 V action noise (intended labels)" in words, res.output
+        assert "ctrlbox/stabilize/noisy-v0" in res.output and "…" not in res.output
+        assert max(len(line) for line in res.output.splitlines()) <= int(columns)
+
+
+def test_writing_many_episodes_shows_its_progress_and_keeps_minaris_metadata(monkeypatch, capsys):
+    """The episodes are written one at a time behind a progress bar (off a terminal: lines),
+    and Minari's size and counts are those of the whole dataset."""
+    monkeypatch.setenv("CTRLBOX_PROGRESS_EVERY_S", "0")
+    rng = np.random.default_rng(8)
+    eps = [fake_episode(rng, 4 + i % 3) for i in range(30)]
+    ds.write_dataset("ctrlbox/swingup/many-v0", eps, "swingup", "lqr", "expert", show_progress=True)
+    err = capsys.readouterr().err
+    assert "writing episodes: 100% (30/30)" in err and " left" in err, err
+    assert "reading it back" in err
+    data = minari.load_dataset("ctrlbox/swingup/many-v0")
+    assert data.total_episodes == 30 and data.total_steps == sum(len(e["rewards"]) for e in eps)
+    # measured once, at the end: what Minari's own measure gives for the finished folder
+    assert data.storage.metadata["dataset_size"] == data.storage.get_size()
+    back = ds.load_episodes("ctrlbox/swingup/many-v0")
+    np.testing.assert_array_equal(back[29]["actions"], eps[29]["actions"])

@@ -275,3 +275,36 @@ def test_collect_checks_its_numbers_before_collecting(tmp_path):
     assert p.returncode == 2
     assert "--action-noise must be a finite number, got inf" in one_line_error(p.stderr)
     assert not (tmp_path / "minari").exists()
+
+
+def test_ctrl_c_in_ppo_collect_stops_within_seconds_and_writes_nothing(tmp_path):
+    """PPO's training prints its progress in a log, and a Ctrl-C during it ends the command at
+    once (not after the seconds the interpreter's shutdown takes), with nothing written."""
+    env = {
+        **env_wide(),
+        "MINARI_DATASETS_PATH": str(tmp_path / "minari"),
+        "CTRLBOX_PROGRESS_EVERY_S": "0.5",
+        "TMPDIR": str(tmp_path),
+    }
+    proc = subprocess.Popen(
+        ctrlbox_command("collect", "--task", "pendulum", "--behavior", "ppo", "--quality",
+                        "replay", "--ppo-timesteps", "1000000", "--name", "ppo"),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+    )  # fmt: skip
+    try:
+        seen = _wait_for(proc, "PPO timesteps: ", timeout=240)  # PPO trains: it says so
+        assert "steps/s" in seen and " left" in seen, seen
+        sent = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+        took = time.monotonic() - sent
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert took < 3.0, f"Ctrl-C took {took:.1f} s"
+    assert "interrupted: nothing was written (ctrlbox/pendulum/ppo-v0 was not created)" in (
+        one_line_error(err)
+    )
+    assert not (tmp_path / "minari" / "ctrlbox" / "pendulum" / "ppo-v0").exists()
+    assert not list(tmp_path.glob("ctrlbox-ppo-*"))  # the policy's temporary folder is gone

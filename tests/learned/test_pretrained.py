@@ -97,3 +97,77 @@ def test_no_checkpoint_runs_the_shipped_policy_of_the_task_and_says_so():
     assert f"running the shipped {default}" in out.stderr
     summary = json.loads(out.stdout.splitlines()[-1])
     assert summary["return_mean"] > 5.5
+
+
+FAKE_SHA = "0" * 64
+
+
+def _fake_index(folder, entries):
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "index.json").write_text(json.dumps({"policies": entries}))
+
+
+def test_the_listing_marks_a_policy_that_fails_its_task_and_never_cuts_the_dataset(
+    tmp_path, monkeypatch
+):
+    import typer
+    from typer.testing import CliRunner
+
+    dataset = "ctrlbox/swingup/grid-energy-lqr-n05-v0"
+    entries = [
+        {"name": "swingup-dlstm", "task": "swingup", "model": "dlstm", "dataset": dataset,
+         "steps": 6000, "return_mean": 5.161, "return_std": 0.009, "weights_sha256": FAKE_SHA},
+        {"name": "swingup-dt", "task": "swingup", "model": "dt", "dataset": dataset,
+         "steps": 6000, "return_mean": 0.242, "return_std": 0.035, "weights_sha256": FAKE_SHA},
+    ]  # fmt: skip
+    _fake_index(tmp_path / "shipped", entries)
+    monkeypatch.setattr(pretrained, "PRETRAINED_DIR", tmp_path / "shipped")
+    app = typer.Typer()
+    app.command(name="pretrained")(pretrained.pretrained)
+    app.command(name="x")(lambda: None)  # two commands: the name stays a subcommand
+    runner = CliRunner()
+    for columns in ("80", "200"):
+        res = runner.invoke(app, ["pretrained"], env={"COLUMNS": columns})
+        assert res.exit_code == 0, res.output
+        assert res.output.count(dataset) == 2 and "…" not in res.output, res.output
+        assert max(len(line) for line in res.output.splitlines()) <= int(columns)
+        lines = res.output.splitlines()
+        marked = [i for i, line in enumerate(lines) if "fails its task" in line]
+        assert len(marked) == 2, res.output  # the failing row (or the line under it) and why
+        assert "a return below 3.0" in lines[marked[-1]]
+        failing_row = next(i for i, line in enumerate(lines) if "0.242" in line)
+        assert marked[0] in (failing_row, failing_row + 1)
+        assert not any("fails" in line for line in lines if "5.161" in line)
+    res = runner.invoke(app, ["pretrained", "--json"])
+    listed = {e["name"]: e["fails_task"] for e in json.loads(res.stdout)}
+    assert listed == {"swingup-dlstm": False, "swingup-dt": True}
+
+
+def test_onnx_runtime_on_a_shipped_policy_names_the_export_into_the_users_cache(
+    tmp_path, monkeypatch
+):
+    entry = next((e for e in pretrained.index() if e["name"] == "stabilize-bc"), None)
+    if entry is None:
+        pytest.skip("no shipped stabilize-bc in this checkout")
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "COLUMNS": "300", "XDG_CACHE_HOME": str(tmp_path / "cache")}
+    cmd = [sys.executable, "-m", "ctrlbox", "run", "-c", "bc", "--task", "stabilize",
+           "--episodes", "1", "-o", "runtime=onnx"]  # fmt: skip
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=env)
+    assert out.returncode == 2
+    errors = [line for line in out.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "Traceback" not in out.stderr, out.stderr
+    cache = (
+        tmp_path
+        / "cache"
+        / "ctrlbox"
+        / "onnx"
+        / f"stabilize-bc-{entry['weights_sha256'][:12]}.onnx"
+    )
+    assert f"`ctrlbox export --checkpoint pretrained:stabilize-bc --onnx {cache}`" in errors[0]
+    assert "-o onnx_path=FILE" in errors[0]
+    assert str(pretrained.PRETRAINED_DIR) not in errors[0]  # never into the installed package
+    assert not list(pretrained.PRETRAINED_DIR.glob("**/*.onnx"))
