@@ -166,6 +166,7 @@ def run(
     from ctrlbox.results import EpisodeResult
     from ctrlbox.targets.base import SensorModel, TargetConfig, TargetError
     from ctrlbox.tasks import get_task
+    from ctrlbox.tasks.spec import start_region
 
     # Every number checked where it is parsed (typer's ranges let NaN and infinity through).
     check_number(handover_angle, "--handover-angle", 0.0, 180.0, low_open=True)
@@ -227,6 +228,7 @@ def run(
             steps = round(takeover_after / task_spec.dt)
             ctrl = TimedHandover(make_controller(expert, ctx), ctrl, steps)
             name = f"{expert}→{name}@{takeover_after:g}s"
+        _warn_stabilizer_start(task_spec.name, expert if takeover_after is not None else controller)
         sensor = None
         if sensor_model:
             from ctrlbox.estimators import ESTIMATORS
@@ -253,6 +255,13 @@ def run(
                 sensor_model=sensor, seed=seed, port=port, baud=baud, options=target_options
             ),
         )
+        # A target that starts where it is (a rig) checks the pose against the task's start
+        # region, unless something swings up first (a handover's swing-up, --takeover-after).
+        region = start_region(task_spec.name)
+        require_start = getattr(tgt, "require_start", None)
+        swings_up_first = handover is not None or takeover_after is not None
+        if region is not None and callable(require_start) and not swings_up_first:
+            require_start(task_spec.name, region)
     except (ControllerError, ValueError) as exc:
         fail(str(exc))
     except TargetError as exc:
@@ -332,6 +341,22 @@ def run(
         raise typer.Exit(143 if terminated_by else 130)
     if result.stop_reason:
         fail(result.stop_reason, code=1)
+
+
+def _warn_stabilizer_start(task: str, starter: str) -> None:
+    """One ``warning:`` line (stderr) when the controller that starts a swing-up episode (the
+    swing-up half of ``A+B``) declares ``stabilizer_only``: it cannot swing the pendulum up."""
+    from ctrlbox.registry import controller_class
+
+    first = starter.partition("+")[0]
+    if task == "swingup" and getattr(controller_class(first), "stabilizer_only", False):
+        err_console.print(
+            f"[yellow]warning:[/] {first} only holds the pendulum near upright and the {task} "
+            "task starts hanging, so it will not swing up: use --task stabilize, or swing up "
+            f"first with --handover (-c energy --handover {first})",
+            soft_wrap=True,
+            highlight=False,
+        )
 
 
 @app.command("eval")

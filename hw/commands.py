@@ -59,6 +59,14 @@ def emulate(
     alpha_offset: Annotated[
         float, typer.Option(help="Added to the initial pendulum angle, rad.")
     ] = 0.0,
+    keep_state: Annotated[
+        bool,
+        typer.Option(
+            "--keep-state",
+            help="A new host connection finds the pendulum where the last host left it (default: "
+            "each new connection starts from --initial, a fresh episode per run).",
+        ),
+    ] = False,
     voltage_limit: Annotated[
         float, typer.Option(help="The device clamps commands to +-this, V.")
     ] = 5.0,
@@ -99,6 +107,8 @@ def emulate(
     """Emulate a Furuta rig behind a pseudo-terminal: dry-run the hardware path without a rig.
 
     Prints where it listens on stdout, then serves until Ctrl-C, SIGTERM or --disconnect-after.
+    Each new host connection starts from --initial (a fresh episode per run) and says so in one
+    line on stderr; --keep-state leaves the pendulum where the last host left it.
 
     Example: ctrlbox emulate --link rig --initial upright --drop 0.01
     """
@@ -115,6 +125,12 @@ def emulate(
                     f"{flag} is not available with --mcu: the firmware injects no faults "
                     "(leave it out, or run the Python emulator without --mcu)"
                 )
+        if not keep_state:  # the bench's plant runs on from power-up, as a rig nobody resets
+            typer.echo(
+                "note: the simavr bench keeps the pendulum's state across host connections: "
+                "restart `ctrlbox emulate --mcu` for a fresh episode",
+                err=True,
+            )
         _run_mcu_bench(
             link=link,
             rate=rate,
@@ -145,7 +161,13 @@ def emulate(
             seed=seed,
             params=params,
         )
-        emulator = Emulator(config, link_path=link, command_log=command_log)
+        emulator = Emulator(
+            config,
+            link_path=link,
+            command_log=command_log,
+            keep_state=keep_state,
+            notify=lambda line: typer.echo(line, err=True),
+        )
         port = emulator.start()
     except (ValueError, FileExistsError) as exc:
         fail(_as_flags(str(exc)))

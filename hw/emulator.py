@@ -14,6 +14,13 @@ Unread output is bounded in age: when the oldest byte waiting on the slave is ol
 ``backlog_s`` (no host, or a host that stopped reading), the slave's input queue is flushed, as a
 device with a small transmit buffer loses old bytes. A host that opens the port therefore reads at
 most ``backlog_s`` of old states (none through pyserial, which flushes its input on open).
+
+Host sessions: a host heartbeat while no host commands is a new host's handshake (see
+:meth:`Emulator._commanded`). The first heartbeat of such a handshake puts the plant back in its
+configured initial state (hanging or upright, at rest, arm at 0), as an operator resets a rig
+between runs, so that every run starts a fresh episode; ``keep_state=True`` keeps the plant where
+the previous host left it. A handshake's repeated heartbeats (the host retries until it sees
+FURUTA_CONFIG) are one session: only a command, or ``NEW_SESSION_S`` without a heartbeat, ends it.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ import termios
 import time
 import tty
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +50,9 @@ PROTOCOL_VERSION = 1
 LOG_HEADER = "device_time_s,event,seq,voltage,enable\n"
 log = logging.getLogger(__name__)
 QUEUE_CAP = 3072  # bytes; the slave's queue length saturates at the line discipline's 4 KiB
+# Heartbeats of one handshake come 0.2 s apart (hw/target.py); a heartbeat this long after the
+# last one, with no command between, is another host's.
+NEW_SESSION_S = 1.0
 
 
 class _DeviceStream(FdStream):
@@ -92,6 +103,9 @@ class Emulator:
     command_log : append one CSV line per event (``device_time_s,event,seq,voltage,enable``;
         events ``command``, ``disable``, ``fault`` (a refused command), ``watchdog``), flushed at
         once. The device time is the tick at which the command was applied.
+    keep_state : a new host connection finds the plant where the last host left it, instead of
+        in the configured initial state (see "Host sessions" in the module docstring).
+    notify : called with one line (no newline) at each new host connection, e.g. to print it.
 
     Examples
     --------
@@ -106,8 +120,13 @@ class Emulator:
         config: EmulatorConfig | None = None,
         link_path: str | Path | None = None,
         command_log: str | Path | None = None,
+        keep_state: bool = False,
+        notify: Callable[[str], None] | None = None,
     ) -> None:
         self.config = config or EmulatorConfig()
+        self.keep_state = keep_state
+        self.notify = notify
+        self.host_sessions = 0  # new host connections (handshakes) seen
         self.link_path = Path(link_path) if link_path is not None else None
         self.command_log = Path(command_log) if command_log is not None else None
         self.m = dialect.load()
@@ -150,9 +169,14 @@ class Emulator:
         except BaseException:
             self.close()
             raise
-        alpha0 = (math.pi if cfg.initial == "upright" else 0.0) + cfg.alpha_offset
-        self.x = np.array([0.0, alpha0, 0.0, 0.0])
+        self.x = self.initial_state()
         return self.port
+
+    def initial_state(self) -> np.ndarray:
+        """The configured start: hanging or upright (plus ``alpha_offset``), at rest, arm at 0."""
+        cfg = self.config
+        alpha0 = (math.pi if cfg.initial == "upright" else 0.0) + cfg.alpha_offset
+        return np.array([0.0, alpha0, 0.0, 0.0])
 
     def stop(self) -> None:
         """Ask :meth:`serve_forever` to return (safe from a signal handler or another thread)."""
@@ -247,6 +271,7 @@ class Emulator:
         self._last_command_ns: int | None = None
         self._next_heartbeat_ns = 0
         self._missed_reported = 0
+        self._handshake_ns: int | None = None  # wall clock of the last handshake heartbeat
 
     def _tick(self, tick: int, t_ns: int) -> Any:
         """One device period at device time ``t_ns``; the state message to send (None: dropped)."""
@@ -316,6 +341,7 @@ class Emulator:
                 # host that left; clear it, or the next run stops at a fault it did not cause.
                 # The motor stays disabled until this host's first command enables it.
                 self.watchdog_tripped = self.fault = False
+                self._new_host()
                 self._send_heartbeat()
                 self._send(
                     self.m.MAVLink_furuta_config_message(
@@ -328,6 +354,25 @@ class Emulator:
                 )
             elif kind == "FURUTA_COMMAND":
                 self._apply_command(t_ns, msg.seq, msg.voltage, msg.enable)
+
+    def _new_host(self) -> None:
+        """A handshake heartbeat: the first of a new host's puts the plant in its initial state."""
+        now, last = time.perf_counter_ns(), self._handshake_ns
+        self._handshake_ns = now
+        commanded_since = (
+            last is not None and self._last_command_ns is not None and self._last_command_ns > last
+        )
+        if last is not None and now - last < NEW_SESSION_S * 1e9 and not commanded_since:
+            return  # a repeated heartbeat of the same handshake
+        self.host_sessions += 1
+        if self.keep_state:
+            line = "new host connection: state kept (--keep-state)"
+        else:
+            self.x = self.initial_state()
+            self._disable()  # the motor is off already (no host commands); say it outright
+            line = f"new host connection: state reset to {self.config.initial}"
+        if self.notify is not None:
+            self.notify(line)
 
     def _commanded(self, t_ns: int) -> bool:
         """Whether a host is in command: a command arrived within the watchdog period.

@@ -10,7 +10,10 @@ loop; rates come from the core's Kalman filter, which bridges dropped samples.
 Safety: the command passes the soft arm limit and the voltage clamp; the run stops (TargetError)
 when no state arrives for ``stale_periods`` periods, when |θ| exceeds ``arm_limit`` or the state
 leaves the task's box, or when the device reports a fault; :meth:`stop` sends zero volts with the
-motor disabled and is called on every exit path.
+motor disabled and is called on every exit path. A task that starts near upright (``stabilize``)
+is refused at the episode's start, before any command, when the pendulum is outside its start
+region (:meth:`HwTarget.require_start`; ``ctrlbox run`` asks for it unless something swings up
+first).
 
 Stale states: the host's limit is kept below the device's watchdog (FURUTA_CONFIG.watchdog_ms),
 so that the host, not the device, notices a silence first and says why. When it stops for one,
@@ -36,7 +39,7 @@ from ctrlbox.hw.link import DEVICE_SYSTEM_ID, Link
 from ctrlbox.model import FurutaModel
 from ctrlbox.results import percentiles
 from ctrlbox.targets.base import TargetConfig, TargetError
-from ctrlbox.tasks.spec import out_of_bounds, soft_arm_limit
+from ctrlbox.tasks.spec import from_upright, out_of_bounds, soft_arm_limit
 
 # The stale-state limit, in control periods: 50 = 200 ms at 250 Hz. Measured on the 2-core
 # development VM with two trainings at nice 19 (and other test runs) loading both cores, load
@@ -140,6 +143,7 @@ class HwTarget:
         self._queue: list[Any] = []
         self._last_heartbeat = 0.0
         self._last_behind = False  # the device's last state or heartbeat said it fell behind
+        self._start_region: tuple[str, float] | None = None  # (task, most |α − π| rad)
         self.stale_periods = self.options.stale_periods  # until the device's watchdog is known
         try:
             self.device_config = self._handshake()
@@ -316,6 +320,32 @@ class HwTarget:
             "and let the pendulum hang still, or use --target-option zero=device"
         )
 
+    def require_start(self, task: str, alpha_bound: float) -> None:
+        """Refuse episodes (TargetError at :meth:`reset`, before any command) that start with the
+        pendulum more than ``alpha_bound`` rad from upright: ``task`` (its name, for the message)
+        holds the pendulum up and cannot swing it up."""
+        self._start_region = (task, float(alpha_bound))
+
+    def _check_start(self) -> None:
+        if self._start_region is None:
+            return
+        task, bound = self._start_region
+        off = from_upright(float(self._x[0, 1]))
+        if off <= bound:
+            return
+        self.stop()  # nothing was commanded: the motor stays disabled at zero volts
+        zeroing = (
+            " with --target-option zero=device (zero=rest takes the start pose as hanging)"
+            if self.options.zero == "rest"
+            else ""
+        )
+        raise TargetError(
+            f"the pendulum is {math.degrees(off):.1f}° from upright, outside the {task} task's "
+            f"start region (within {math.degrees(bound):.0f}°), so the motor was not started; "
+            f"put the pendulum upright{zeroing}, or swing it up first: --task swingup (-c energy "
+            "--handover lqr), or --takeover-after S --expert energy+lqr"
+        )
+
     def reset(self, x0: np.ndarray) -> np.ndarray:
         """Zero and start an episode; ``x0`` is ignored (a rig starts where it is)."""
         # Before the first state is taken: the first estimator of a process imports filterpy and
@@ -330,6 +360,7 @@ class HwTarget:
         if msg is None:
             raise self._stale_stop(f"no state from {self.port} at the episode's start")
         self._x = self._estimator.reset(self._angles(msg)[None, :])
+        self._check_start()
         self._last_seq = msg.seq
         self._pending = msg
         self._u = np.zeros(1)

@@ -332,8 +332,8 @@ def _build_train() -> Any:
     --name lqr-noisy` makes:
 
     \b
-    ctrlbox train --model dlstm --dataset ctrlbox/stabilize/lqr-noisy-v0 --warmup-steps 1000 \\
-        --out runs/dlstm
+    ctrlbox train --model dlstm --dataset ctrlbox/stabilize/lqr-noisy-v0 \\
+        --warmup-steps 1000 --out runs/dlstm
     """
     return train
 

@@ -116,6 +116,9 @@ class LQRController(ControllerBase):
 
     name: ClassVar[str] = "lqr"
     Options: ClassVar[type] = LQROptions
+    # It holds the pendulum near upright and cannot swing it up (`ctrlbox run` warns when it
+    # starts a swing-up episode).
+    stabilizer_only: ClassVar[bool] = True
 
     def __init__(self, ctx: ControlContext, **options: object) -> None:
         super().__init__(ctx, **options)

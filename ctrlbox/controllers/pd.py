@@ -49,6 +49,9 @@ class PDController(ControllerBase):
 
     name: ClassVar[str] = "pd"
     Options: ClassVar[type] = PDOptions
+    # It holds the pendulum near upright and cannot swing it up (`ctrlbox run` warns when it
+    # starts a swing-up episode).
+    stabilizer_only: ClassVar[bool] = True
 
     def __init__(self, ctx: ControlContext, **options: object) -> None:
         super().__init__(ctx, **options)

@@ -82,9 +82,28 @@ def _start_swingup(rng: np.random.Generator, n: int) -> np.ndarray:
     return rng.normal(0.0, 0.01, size=(n, 4))
 
 
+# The stabilize task starts within STABILIZE_START of upright (and of the arm's centre).
+STABILIZE_START = np.pi / 24  # rad, 7.5°
+# A rig may start a task's episode this much farther from upright than the task's own starts.
+START_MARGIN = np.pi / 24  # rad, 7.5°: 15° in all for stabilize, below the 20° handover region
+START_REGIONS = {"stabilize": STABILIZE_START + START_MARGIN}  # task -> most |α − π|, rad
+
+
+def start_region(task: str) -> float | None:
+    """The most |α − π| (rad) at which an episode of ``task`` may start on a rig that starts
+    where it is (``--target hw``): the task's widest start plus ``START_MARGIN``. None: the task
+    starts anywhere (swing-up starts hanging, and a swing-up controller copes with any start)."""
+    return START_REGIONS.get(task)
+
+
+def from_upright(alpha: float) -> float:
+    """|α − π| wrapped to [0, π], rad."""
+    return float(abs(alpha % (2 * np.pi) - np.pi))
+
+
 def _start_stabilize(rng: np.random.Generator, n: int) -> np.ndarray:
     # Near upright, on either side: θ = ±U(π/48, π/24), α = π ± U(π/48, π/24), at rest.
-    lo, hi = np.pi / 48, np.pi / 24
+    lo, hi = np.pi / 48, STABILIZE_START
     x = np.zeros((n, 4))
     x[:, 0] = rng.choice([-1.0, 1.0], size=n) * rng.uniform(lo, hi, size=n)
     x[:, 1] = np.pi + rng.choice([-1.0, 1.0], size=n) * rng.uniform(lo, hi, size=n)

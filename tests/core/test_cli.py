@@ -152,3 +152,33 @@ def test_recorded_states_equal_the_trajectory_of_the_run(tmp_path):
     ]
     assert [step for step, _ in switches] == expected and len(expected) == 2
     assert all(text == "energy→lqr" for _, text in switches)
+
+
+def test_a_stabilizer_on_the_swingup_task_warns_and_names_the_fixes():
+    """LQR alone on the default task (swing-up) cannot swing up: one warning on stderr, so the
+    --json line stays the only line of stdout."""
+    p = ctrlbox("run", "-c", "lqr", "--duration", "0.2", "--json")
+    assert p.returncode == 0, p.stderr
+    warnings = [line for line in p.stderr.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1, p.stderr
+    assert "--task stabilize" in warnings[0] and "-c energy --handover lqr" in warnings[0]
+    assert len(p.stdout.strip().splitlines()) == 1
+    assert json.loads(p.stdout)["task"] == "swingup"
+    # PD declares the same; the swing-up half of a handover pair counts, not its stabilizer.
+    p = ctrlbox("run", "-c", "pd", "--handover", "lqr", "--duration", "0.2")
+    assert p.returncode == 0, p.stderr
+    assert "warning: pd only holds the pendulum near upright" in p.stderr
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["-c", "lqr", "--task", "stabilize"],
+        ["-c", "energy", "--handover", "lqr"],
+        ["-c", "lqr", "--takeover-after", "0.1", "--expert", "energy+lqr"],
+    ],
+)
+def test_no_stabilizer_warning_where_the_start_fits(args):
+    p = ctrlbox("run", *args, "--duration", "0.2")
+    assert p.returncode == 0, p.stderr
+    assert "warning:" not in p.stderr

@@ -295,6 +295,53 @@ def test_host_closes_and_reopens(rigs):
     rig.finish()
 
 
+def _push_then_reconnect(rig: Rig) -> tuple[object, list]:
+    """A host swings the arm with 2 V for 0.3 s, disables and leaves; a second host connects,
+    its handshake's heartbeat sent three times (as a host retries). The first host's last state,
+    and the second's states after its FURUTA_CONFIG."""
+    host = Host(rig.link_path)
+    host.handshake()
+    moved = states(host.collect(0.3, respond=lambda s: host.command(2.0)))[-1]
+    host.command(0.0, enable=0)
+    host.close()
+    time.sleep(0.5)  # past the watchdog period: a host no longer commands (Emulator._commanded)
+    host = Host(rig.link_path)
+    for _ in range(3):
+        host.heartbeat()
+        time.sleep(0.05)
+    got = host.collect(2.0)
+    kinds = [msg.get_type() for _, msg in got]
+    assert "FURUTA_CONFIG" in kinds
+    after = states(got[kinds.index("FURUTA_CONFIG") :])
+    host.close()
+    return moved, after
+
+
+@REALTIME
+def test_a_new_host_connection_starts_from_the_initial_state(rigs):
+    """Each run is a fresh episode, as an operator resets a rig: the pendulum and arm the last
+    host moved are back at rest where --initial puts them, and the emulator says so once per
+    connection (a handshake's repeated heartbeats are one)."""
+    rig = rigs()
+    moved, after = _push_then_reconnect(rig)
+    assert abs(moved.theta_counts) > 50  # the first host did move the arm
+    assert after and all((s.theta_counts, s.alpha_counts, s.voltage) == (0, 0, 0.0) for s in after)
+    assert all(s.status & MAV.FURUTA_STATUS_MOTOR_ENABLED == 0 for s in after)
+    err = rig.finish()
+    assert err.count("new host connection: state reset to hanging") == 2, err
+
+
+@REALTIME
+def test_keep_state_leaves_the_pendulum_where_the_last_host_left_it(rigs):
+    rig = rigs("--keep-state")
+    moved, after = _push_then_reconnect(rig)
+    assert abs(moved.theta_counts) > 50
+    assert after and abs(after[0].theta_counts) > 50  # still out there, coasting
+    err = rig.finish()
+    assert err.count("new host connection: state kept (--keep-state)") == 2, err
+    assert "state reset" not in err
+
+
 def test_bad_options_exit_2(tmp_path):
     regular = tmp_path / "not-a-link"
     regular.write_text("keep me")

@@ -91,6 +91,46 @@ def test_a_pendulum_that_is_not_at_rest_ends_the_run_with_one_line(emulator):
     assert last_command_disables(emulator)  # the motor is zeroed on this exit path too
 
 
+@pytest.mark.emulator_args("--initial", "hanging")
+@pytest.mark.parametrize("zero", ["device", "rest"])
+def test_stabilize_refuses_a_pendulum_that_is_not_upright(emulator, zero):
+    """LQR cannot swing up: on a hanging pendulum the stabilize task stops before its first
+    command, says what it saw and what to do, and the motor stays at zero."""
+    p = hw_run(emulator, "--target-option", f"zero={zero}", "--duration", "1")
+    assert p.returncode == 1, p.stderr
+    line = one_line_error(p.stderr)
+    assert "the pendulum is 180.0° from upright, outside the stabilize task's start" in line
+    assert "put the pendulum upright" in line and "--task swingup" in line
+    assert "--takeover-after" in line
+    assert ("zero=device" in line) == (zero == "rest")  # zero=rest zeroes it hanging
+    events = emulator.events()
+    assert events and all(e[1] == "disable" and e[3] == 0.0 for e in events), events
+
+
+@REALTIME
+@pytest.mark.emulator_args("--initial", "hanging")
+def test_stabilize_with_a_takeover_starts_hanging(emulator):
+    """--takeover-after swings up first (its expert), so a hanging start is what it expects."""
+    p = hw_run(emulator, "--takeover-after", "3", "--expert", "energy+lqr", "--duration", "1")
+    assert p.returncode == 0, p.stderr
+    assert "from upright" not in p.stderr
+    assert [e for e in emulator.events() if e[1] == "command" and e[3] != 0.0]
+
+
+def test_the_start_region_is_the_tasks_starts_plus_a_margin():
+    from ctrlbox.tasks.spec import STABILIZE_START, from_upright, start_region
+
+    region = start_region("stabilize")
+    assert region is not None and np.degrees(region) == pytest.approx(15.0)
+    starts = get_task("stabilize").sample_start(np.random.default_rng(0), 1000)
+    assert max(from_upright(a) for a in starts[:, 1]) <= STABILIZE_START < region
+    assert start_region("swingup") is None
+    assert from_upright(np.pi) == 0.0 and from_upright(3 * np.pi + 0.1) == pytest.approx(0.1)
+    assert from_upright(0.0) == pytest.approx(np.pi) and from_upright(-0.1) == pytest.approx(
+        np.pi - 0.1
+    )
+
+
 @REALTIME  # the host must be up within the emulator's 6 s: a loaded machine took longer once
 @pytest.mark.emulator_args(
     "--initial", "hanging", "--alpha-offset", "0.5", "--disconnect-after", "6"

@@ -115,6 +115,22 @@ def test_a_learned_policy_loses_no_state_at_the_start_of_its_episode(emulator, m
 
 
 @REALTIME
+@pytest.mark.emulator_args("--initial", "upright")
+def test_consecutive_runs_against_one_emulator_each_start_upright(emulator):
+    """README starts one emulator and runs several examples against it. Each run is a new host
+    connection, which the emulator starts from --initial: the second run holds as the first
+    (it used to start from the pendulum the first run left to fall, and stopped at the arm
+    limit after 0.4 s)."""
+    for _ in range(2):
+        p, s = stabilize_through(emulator, seconds=2)
+        assert p.returncode == 0, p.stderr
+        assert s["steps"] == [500] and not any(s["terminated"])
+        assert s["return_mean"] > 0.98 * 2.0
+    err = emulator.finish()
+    assert err.count("new host connection: state reset to upright") == 2, err
+
+
+@REALTIME
 @pytest.mark.emulator_args("--initial", "upright", "--drop", "0.1")
 def test_dropped_states_are_bridged_and_counted(emulator):
     p, s = stabilize_through(emulator, seconds=3)
