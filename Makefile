@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.ctrlbox-installed
 PYTHON ?= python3
 
-.PHONY: setup demo test test-slow soak browser-deps bench bench-save acceptance-learned grid grid-status report \
+.PHONY: setup demo test test-slow readme-examples soak browser-deps bench bench-save acceptance-learned grid grid-status report \
 	pretrained \
 	lint format clean
 
@@ -29,6 +29,12 @@ test: $(STAMP) lint firmware
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -m slow
+
+# Every shell example of README.md on a fresh clone of HEAD, except those tagged long or hardware
+# (tests/docs/test_readme_examples.py; README_SOURCE=worktree adds the uncommitted changes).
+README_SOURCE ?= head
+readme-examples: $(STAMP)
+	CTRLBOX_README_SOURCE=$(README_SOURCE) $(PY) -m pytest -m slow tests/docs/test_readme_examples.py
 
 # 10 minutes of LQR at 250 Hz through the emulator; fails if RSS or latency grow (scripts/soak.py).
 soak: $(STAMP)
