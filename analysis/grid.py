@@ -419,11 +419,29 @@ def _train_cell(job: CellJob, on_epoch: Callable[[dict], None] | None) -> dict[s
     total = budget["epochs"] * budget["steps_per_epoch"]
     every = max(1, total // 10)
 
+    first: list[tuple[int, float]] = []  # (step, time) of the first step this process trains
+
     def progress(step: int, loss: float) -> None:  # a line per 10 %: the log shows it is alive
+        now = time.perf_counter()
+        if not first:
+            first.append((step, now))
         if step % every == 0:
             print(
-                f"  {cell['id']}: step {step}/{total}, loss {loss:.5f}", file=sys.stderr, flush=True
+                f"  {cell['id']}: step {step}/{total}, loss {loss:.5f}{pace(step, now)}",
+                file=sys.stderr,
+                flush=True,
             )
+
+    def pace(step: int, now: float) -> str:
+        """``, 2.1 steps/s, ~29 min 10 s left`` from the steps this process trained (a resumed
+        cell counts only those), or nothing before there are any."""
+        from ctrlbox.cli_output import duration
+
+        step0, t0 = first[0]
+        if step <= step0 or now <= t0:
+            return ""
+        rate = (step - step0) / (now - t0)
+        return f", {rate:.1f} steps/s, ~{duration((total - step) / rate)} left of its training"
 
     def epoch_done(row: dict) -> None:
         print(

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import signal
 import subprocess
 import textwrap
@@ -188,6 +189,9 @@ def test_a_grid_runs_writes_results_and_skips_them_next_time(minari, tmp_path):
     assert out.returncode == 0, out.stderr
     # the summary's return column counts the budget's episodes (2), not the paper's 30
     assert "return (2 ep.)" in out.stderr and "30 ep." not in out.stderr
+    # each cell's progress lines give its pace and the time its training has left
+    paced = re.findall(r"step (\d+)/(\d+), loss [\d.]+, ([\d.]+) steps/s, ~(.+) left", out.stderr)
+    assert paced and all(float(rate) > 0 for _, _, rate, _ in paced), out.stderr
     results = results_of(tmp_path / "results")
     assert set(results) == {
         "tiny.dlstm-K=4-hidden=16-n_layer=1.paper.s0",
