@@ -22,8 +22,16 @@ from ctrlbox.analysis.grid_options import (
     select_or_fail,
     shown_only,
 )
-from ctrlbox.cli_output import err_console, fail
+from ctrlbox.cli_output import duration, err_console, fail
 from ctrlbox.learned.train import DEFAULT_PRECISION
+
+
+def _time_left(started: float, done: int, total: int, what: str) -> str:
+    """``, ~1 min 05 s left of this row`` at the pace since ``started``, or nothing when done."""
+    if done >= total or done <= 0:
+        return ""
+    per = (time.perf_counter() - started) / done
+    return f", ~{duration((total - done) * per)} left {what}"
 
 
 def probe_cmd(
@@ -61,7 +69,8 @@ def probe_cmd(
         )
     done = already = 0
     missing = []  # cells without a result and a checkpoint: nothing to probe
-    for cell in cells:
+    probe_s: list[float] = []  # seconds each probe took, for the time left
+    for index, cell in enumerate(cells):
         result, ckpt = finished_cell(results, runs, chosen, cell, precision)
         if result is None:
             missing.append(cell)
@@ -78,6 +87,7 @@ def probe_cmd(
                 soft_wrap=True,
                 highlight=False,
             )
+        err_console.print(f"probing {cell.id} ...", highlight=False)
         started = time.perf_counter()
         try:
             probe = probe_cell(result, ckpt, out)
@@ -88,11 +98,14 @@ def probe_cmd(
                 f"'{cell.id}' --force), then probe again",
                 code=1,
             )
+        probe_s.append(time.perf_counter() - started)
         rtg = ", ".join(f"{p['target_return']:.2f}→{p['mean']:.2f}" for p in probe.get("rtg", []))
         if "streaming" in probe:
             w, st = probe["streaming"]["window"], probe["streaming"]["streaming"]
             rtg += f"; window {w['mean']:.3f}, streaming {st['mean']:.3f}"
-        err_console.print(f"{cell.id}: {rtg} ({time.perf_counter() - started:.0f} s)")
+        left = len(cells) - index - 1  # at most this many cells still to probe
+        eta = f", at most ~{duration(left * sum(probe_s) / len(probe_s))} left" if left else ""
+        err_console.print(f"{cell.id}: {rtg} ({probe_s[-1]:.0f} s{eta})")
         done += 1
     if not missing:
         if done:
@@ -266,7 +279,10 @@ def rig_cmd(
                 ckpt,
                 episodes,
                 seed,
-                on_episode=lambda i, r: err_console.print(f"  {name}: episode {i + 1}: {r:.3f}"),
+                on_episode=lambda i, r: err_console.print(
+                    f"  {name}: episode {i + 1}/{episodes}: {r:.3f}"
+                    + _time_left(started, i + 1, episodes, "of this row")
+                ),
                 cell_seed=s,
             )
         except RuntimeError as exc:

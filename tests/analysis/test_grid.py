@@ -347,6 +347,9 @@ def test_a_rig_row_runs_a_cell_checkpoint_through_the_emulator(minari, tmp_path)
 
     out = rig(2)
     assert out.returncode == 0, out.stderr
+    # each episode's line says where the row is and, before its last episode, the time left
+    assert re.search(r"episode 1/2: [\d.-]+, ~.+ left of this row", out.stderr), out.stderr
+    assert re.search(r"episode 2/2: [\d.-]+\n", out.stderr), out.stderr
     (row,) = (tmp_path / "results" / "rig").glob("*.json")
     result = json.loads(row.read_text())
     assert result["episodes"] == 2 and len(result["returns"]) == 2
