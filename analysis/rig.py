@@ -197,6 +197,19 @@ def run_row(
         "missed_states": lost,
         "load_average": loads,  # the host's 1-minute load average at each episode's start
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        **provenance(checkpoint),
+    }
+
+
+def provenance(checkpoint: Path) -> dict[str, Any]:
+    """What a rig or probe file rests on: the code (commit, versions, the CPU and its bf16
+    units) and the checkpoint's weights (their SHA-256, as its config.json records it)."""
+    from ctrlbox.analysis.grid import code_version
+    from ctrlbox.learned.checkpoint import checkpoint_info
+
+    return {
+        "code": code_version(),
+        "checkpoint_sha256": checkpoint_info(checkpoint)["weights_sha256"],
     }
 
 

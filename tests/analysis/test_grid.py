@@ -4,6 +4,7 @@ agree. Tiny models on a tiny dataset, through the command line as a user runs it
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import re
@@ -353,6 +354,10 @@ def test_a_rig_row_runs_a_cell_checkpoint_through_the_emulator(minari, tmp_path)
     (row,) = (tmp_path / "results" / "rig").glob("*.json")
     result = json.loads(row.read_text())
     assert result["episodes"] == 2 and len(result["returns"]) == 2
+    # what the row rests on: the commit and CPU, and the hash of the weights it ran
+    weights = next((tmp_path / "runs-results").rglob("model.safetensors")).read_bytes()
+    assert result["checkpoint_sha256"] == hashlib.sha256(weights).hexdigest()
+    assert result["code"]["git_commit"] and result["code"]["cpu"]
     # the expert's 2 s always run (500 steps at 250 Hz, through the serial link); the tiny BC
     # that takes over may let the pendulum fall before the 3 s are up
     assert all(500 < n <= 750 for n in result["steps"]), result["steps"]
