@@ -109,6 +109,10 @@ def test_a_learned_policy_loses_no_state_at_the_start_of_its_episode(emulator, m
     showed as some 130 lost at the start of every episode of the rig table. (The LQR runs above
     never saw it: python-control imports SciPy before the target starts.)"""
     p, s = run_cli(*stabilize_args(emulator, "--duration", "2", "-o", mode, controller="dlstm"))
+    if p.returncode == 2 and "would fall behind the rig" in p.stderr:
+        # the window step's warm-up p99 was over the 4 ms period (a loaded machine), so the run
+        # was refused before it started, as it must be: what this test checks cannot be seen
+        pytest.skip(f"this machine is too busy for the window step now: {p.stderr.strip()}")
     assert p.returncode == 0, p.stderr
     assert s["steps"] == [500] and not any(s["terminated"])
     assert s["target_stats"]["missed_states"] == 0
