@@ -224,6 +224,18 @@ def head_commit(root: Path | None = None) -> str:
     return (out.stdout.strip() if out.returncode == 0 else "") or "unknown"
 
 
+def provenance(checkpoint: Path) -> dict[str, Any]:
+    """What a rig or probe file rests on: the code (:func:`code_version`: commit, versions, the
+    CPU and its bf16 units) and the checkpoint's weights (their SHA-256, as its config.json
+    records it)."""
+    from ctrlbox.learned.checkpoint import checkpoint_info
+
+    return {
+        "code": code_version(),
+        "checkpoint_sha256": checkpoint_info(checkpoint)["weights_sha256"],
+    }
+
+
 def code_version(root: Path | None = None) -> dict[str, str]:
     """ctrlbox's and torch's versions, the CPU, and the git commit of the checkout (if it is
     one; ``+dirty`` when code differs from it, changes to the result folders aside)."""

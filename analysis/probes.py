@@ -117,7 +117,7 @@ def probe_cell(result: dict[str, Any], checkpoint: Path, out: Path) -> dict[str,
     cell = result["cell"]
     info = checkpoint_info(checkpoint)
     best = float(info.get("meta", {}).get("target_return", 0.0) or 0.0)
-    from ctrlbox.analysis.rig import provenance
+    from ctrlbox.analysis.grid import provenance
 
     probe: dict[str, Any] = {"format": PROBE_FORMAT, "cell": cell, "best_return": best}
     probe.update(provenance(checkpoint))

@@ -179,6 +179,8 @@ def run_row(
         shown_path(checkpoint) if a == str(checkpoint) else a for a in run_args
     ]  # no path of this machine in a committed file
     command = " ".join(["ctrlbox", *shown, "--port", "rig"])
+    from ctrlbox.analysis.grid import provenance
+
     return {
         "format": RIG_FORMAT,
         "row": row["row"],
@@ -197,19 +199,7 @@ def run_row(
         "missed_states": lost,
         "load_average": loads,  # the host's 1-minute load average at each episode's start
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
-        **provenance(checkpoint),
-    }
-
-
-def provenance(checkpoint: Path) -> dict[str, Any]:
-    """What a rig or probe file rests on: the code (commit, versions, the CPU and its bf16
-    units) and the checkpoint's weights (their SHA-256, as its config.json records it)."""
-    from ctrlbox.analysis.grid import code_version
-    from ctrlbox.learned.checkpoint import checkpoint_info
-
-    return {
-        "code": code_version(),
-        "checkpoint_sha256": checkpoint_info(checkpoint)["weights_sha256"],
+        **provenance(checkpoint),  # the commit, the CPU, the weights it ran
     }
 
 
