@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from ctrlbox.recording.writer import LOOPBACK, viewer_executable
+from ctrlbox.recording.writer import LOOPBACK, WEB_VIEWER_PORT, viewer_executable
 
 
 def _rrd_version(path: Path) -> tuple[int, int] | None:
@@ -377,18 +377,63 @@ def replay(
     # The native viewer hosts a gRPC server, by default on 0.0.0.0:9876: keep it on loopback, and
     # on a free port when another viewer holds 9876.
     command = [viewer_executable(), str(path), "--bind", LOOPBACK, "--port", "auto"]
-    if web:
-        command += ["--web-viewer"]
+    if web:  # its HTTP server too: on 9090 while that is free, else on a free port
+        command += ["--web-viewer", "--web-viewer-port", str(web_viewer_port())]
     elif not has_display():
         raise ReplayError(NO_DISPLAY)
-    viewer = subprocess.Popen(command, preexec_fn=die_with_parent())
+    # Its own process group, so whatever the viewer starts goes with it.
+    viewer = subprocess.Popen(command, preexec_fn=die_with_parent(), process_group=0)
     try:
         code = viewer.wait()
     except KeyboardInterrupt:  # the viewer got the terminal's Ctrl-C too
-        return
+        code = 130
     finally:
-        if viewer.poll() is None:  # SIGTERM to us, or an error: no server left behind
-            viewer.terminate()
-            viewer.wait(timeout=10)
+        _stop_group(viewer)  # SIGTERM to us, or an error: no server left behind
     if code not in (0, 130):
         raise ReplayError(f"the Rerun viewer exited with status {code}")
+
+
+def web_viewer_port(preferred: int = WEB_VIEWER_PORT) -> int:
+    """``preferred`` if nothing listens on it on loopback, else a free port the system picks.
+
+    Rerun's web viewer takes 9090 by default and exits when another server holds it (a second
+    ``replay --web``, another program); its gRPC port has ``--port auto``, this is the same for
+    the HTTP one.
+    """
+    import socket
+
+    for port in (preferred, 0):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+            try:
+                probe.bind((LOOPBACK, port))
+            except OSError:
+                continue
+            return int(probe.getsockname()[1])
+    raise ReplayError(f"no free port on {LOOPBACK} for the web viewer")
+
+
+def _stop_group(proc: Any, grace: float = 10.0) -> None:
+    """SIGTERM to ``proc``'s process group (its own, see ``process_group=0``), SIGKILL after
+    ``grace`` seconds; a group already gone is fine."""
+    import signal
+    import time
+
+    for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 5.0)):
+        try:
+            os.killpg(proc.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            break  # nothing left in the group
+        deadline = time.monotonic() + wait
+        while time.monotonic() < deadline:
+            if proc.poll() is not None and not _group_alive(proc.pid):
+                return
+            time.sleep(0.05)
+    proc.poll()
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except (ProcessLookupError, PermissionError):
+        return False
+    return True

@@ -24,6 +24,7 @@ STATE_NAMES = ("theta", "alpha", "theta_dot", "alpha_dot")
 _SERIES_LABELS = ("θ [rad]", "α [rad]", "dθ/dt [rad/s]", "dα/dt [rad/s]")
 LOOPBACK = "127.0.0.1"
 VIEWER_PORT = 9876
+WEB_VIEWER_PORT = 9090  # the web viewer's HTTP port (Rerun's default) while it is free
 
 
 def wrap_upright(alpha: np.ndarray) -> np.ndarray:

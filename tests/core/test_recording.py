@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 
@@ -250,30 +251,61 @@ def test_read_scalars_names_a_missing_entity(rrd):
 def test_replay_runs_the_bundled_viewer_on_loopback(monkeypatch, rrd):
     import ctrlbox.recording.reader as reader
 
-    calls = []
+    calls, started = [], []
+    real_popen = subprocess.Popen
 
     class FakeViewer:
+        """A viewer that exits 0 at once and leaves a process of its group behind (a real one)."""
+
         def __init__(self, command, **options):
             calls.append(command)
-            # the viewer dies with the command (its preexec asks for the parent-death signal)
+            # the viewer dies with the command (its preexec asks for the parent-death signal),
+            # in a group of its own that replay stops when the viewer is done
             assert callable(options.get("preexec_fn")), options
+            assert options.get("process_group") == 0, options
+            self.left = real_popen(["sleep", "60"], process_group=0)
+            started.append(self.left)
+            self.pid = self.left.pid
 
         def wait(self, timeout=None):
             return 0
 
         def poll(self):
+            self.left.poll()  # reaps what replay's SIGTERM ended
             return 0
 
     monkeypatch.setattr(subprocess, "Popen", FakeViewer)
     monkeypatch.setattr(reader, "has_display", lambda: True)
     replay(rrd)
     replay(rrd, web=True)
+    # nothing of a viewer's group outlives replay
+    assert [p.poll() for p in started] == [-signal.SIGTERM] * 2
     native, web = calls
     assert native[:2] == [recording.viewer_executable(), str(rrd)]
     assert os.access(native[0], os.X_OK)
     # Both serve gRPC; both on loopback only (the native viewer's default is 0.0.0.0:9876).
     assert native[native.index("--bind") + 1] == "127.0.0.1" and "--web-viewer" not in native
     assert "--web-viewer" in web and web[web.index("--bind") + 1] == "127.0.0.1"
+    assert 0 < int(web[web.index("--web-viewer-port") + 1]) < 65536
+
+
+def test_the_web_viewer_takes_a_free_port_when_9090_is_held():
+    import socket
+
+    from ctrlbox.recording.reader import web_viewer_port
+    from ctrlbox.recording.writer import WEB_VIEWER_PORT
+
+    with socket.socket() as held:
+        try:
+            held.bind(("127.0.0.1", WEB_VIEWER_PORT))
+        except OSError:
+            pytest.skip(f"port {WEB_VIEWER_PORT} is held here already")
+        held.listen()
+        port = web_viewer_port()
+        assert port != WEB_VIEWER_PORT
+        with socket.socket() as probe:
+            probe.bind(("127.0.0.1", port))  # free indeed
+    assert web_viewer_port() == WEB_VIEWER_PORT  # released: the default again
 
 
 def test_recorder_arguments_are_checked(tmp_path, episodes):

@@ -7,6 +7,7 @@ phase portraits), not a browser error page (white, grey text) or a viewer still 
 from __future__ import annotations
 
 import base64
+import contextlib
 import io
 import json
 import os
@@ -105,11 +106,8 @@ def shows_a_recording(image: np.ndarray | None) -> bool:
     return (spread > 80).mean() > 0.002 and colours > 500
 
 
-# Slow (make test-slow) again, not in the default suite: within this test, 1 run in 3 to 5 (with
-# Chromium installed), `ctrlbox replay --web` exits 0 at once while its viewer lives on holding
-# the pipes, so no URL is read; 8 runs of the same command outside pytest never did. Until that
-# is understood (a replay that returns while its viewer lives is a bug), CI must not hang on it.
-@pytest.mark.slow
+# The web viewer's HTTP port is 9090 only while that is free (a second `replay --web`, or a viewer
+# left by something else, once made this test fail: ctrlbox.recording.reader.web_viewer_port).
 def test_the_web_viewer_shows_the_recording_in_chromium(tmp_path):
     started, why = viewer_deps.chromium()
     if not started:
@@ -141,13 +139,18 @@ def test_the_web_viewer_shows_the_recording_in_chromium(tmp_path):
             image = browser.screenshot()
         if image is not None:
             Image.fromarray(image.astype(np.uint8)).save(tmp_path / "viewer.png")  # to look at
+        serving = server.poll() is None  # replay blocks while its viewer serves
     finally:
         if browser is not None:
             browser.close()
-        os.killpg(server.pid, signal.SIGINT)
+        with contextlib.suppress(ProcessLookupError):  # a replay that ended already
+            os.killpg(server.pid, signal.SIGINT)
         try:
-            server.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
+            _, err = server.communicate(timeout=20)
+        except subprocess.TimeoutExpired:  # the viewer outlived Ctrl-C of replay
             os.killpg(server.pid, signal.SIGKILL)
             server.communicate()
+            raise
+    assert serving, f"replay returned while its web viewer was in use: {err}"
     assert shows_a_recording(image), "no coloured plots: an error page or a viewer still loading"
+    assert server.returncode == 0, err  # Ctrl-C ends a web viewer normally
