@@ -29,7 +29,17 @@ import numpy as np
 
 ENCODER_COUNTS = 2048  # counts per revolution of both encoders (FurutaParams.encoder_counts)
 ENCODER_STEP = 2 * math.pi / ENCODER_COUNTS  # rad per count
-QUANTIZATION_STD = ENCODER_STEP / math.sqrt(12)  # std of a uniform rounding error, rad
+
+
+def quantization_std(counts_per_rev: int) -> float:
+    """Std of the rounding error of an encoder with ``counts_per_rev`` counts, rad (uniform
+    over one count: step / sqrt(12))."""
+    if not counts_per_rev >= 1:
+        raise ValueError(f"counts_per_rev must be >= 1, got {counts_per_rev!r}")
+    return 2 * math.pi / counts_per_rev / math.sqrt(12)
+
+
+QUANTIZATION_STD = quantization_std(ENCODER_COUNTS)  # of the default encoders, rad
 
 # Tuned on energy swing-ups of the default rig at 250 Hz with 2048-count encoders (see
 # KalmanRateEstimator, "Tuning"): within 1 % of the lowest RMS rate error, at less voltage chatter

@@ -73,6 +73,14 @@ def emulate(
     params: Annotated[str, typer.Option(help="Plant parameter preset: paper or quanser.")] = (
         "paper"
     ),
+    counts_per_rev: Annotated[
+        int,
+        typer.Option(
+            "--counts-per-rev",
+            metavar="N",
+            help="Encoder counts per revolution of both joints (a Qube-Servo 2: 2048).",
+        ),
+    ] = 2048,
     seed: Annotated[int | None, typer.Option(help="Seed of the fault injection.")] = None,
     command_log: Annotated[
         Path | None,
@@ -118,6 +126,11 @@ def emulate(
     from ctrlbox.hw.emulator import Emulator, EmulatorConfig
 
     if mcu:
+        if counts_per_rev != 2048:
+            fail(
+                "--counts-per-rev is not available with --mcu: the firmware's board profile "
+                "sets its encoders (--mcu-board)"
+            )
         faults = {"--drop": drop, "--corrupt": corrupt, "--delay-ms": delay_ms, "--seed": seed}
         for flag, value in faults.items():
             if value:
@@ -158,6 +171,7 @@ def emulate(
             initial=initial.value,
             alpha_offset=alpha_offset,
             voltage_limit=voltage_limit,
+            counts_per_rev=counts_per_rev,
             seed=seed,
             params=params,
         )
@@ -211,6 +225,7 @@ _FLAGS = {
     "drop": "--drop",
     "corrupt": "--corrupt",
     "alpha_offset": "--alpha-offset",
+    "counts_per_rev": "--counts-per-rev",
 }
 
 

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from ctrlbox.controllers.base import ControllerError, bounded, parse_options
-from ctrlbox.estimators import KalmanRateEstimator
+from ctrlbox.estimators import KalmanRateEstimator, quantization_std
 from ctrlbox.hw.link import DEVICE_SYSTEM_ID, Link
 from ctrlbox.model import FurutaModel
 from ctrlbox.results import percentiles
@@ -351,7 +351,10 @@ class HwTarget:
         # Before the first state is taken: the first estimator of a process imports filterpy and
         # SciPy (0.6 s), and a state taken before that is as old when the loop starts, with the
         # device's dropped backlog a gap of some 150 states at the first step.
-        self._estimator = KalmanRateEstimator(self.dt, batch_size=1)
+        # The measurement noise is the quantization of the device's encoders (FURUTA_CONFIG).
+        self._estimator = KalmanRateEstimator(
+            self.dt, batch_size=1, angle_std=quantization_std(self.counts_per_rev)
+        )
         self._drop_unread()
         if self.options.zero == "rest":
             self._zero_at_rest()

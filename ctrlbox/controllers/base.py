@@ -23,9 +23,13 @@ class ControllerError(ValueError):
 
 @dataclass(frozen=True)
 class ControlContext:
-    """What a controller is built for: the plant model and the control period (s)."""
+    """What a controller is built for: the plant model and the control period (s).
 
-    model: FurutaModel
+    ``model`` is None on the gym tasks (pendulum, inverted-pendulum), which have no CasADi
+    model: the controllers registered for them (learned ones, ``invpend-lqr``) do not read it.
+    """
+
+    model: FurutaModel | None
     dt: float = 1.0 / 250.0
     task: str | None = None
 

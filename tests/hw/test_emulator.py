@@ -353,6 +353,7 @@ def test_bad_options_exit_2(tmp_path):
         "--watchdog-ms": ["--watchdog-ms", "0"],
         "--delay-ms": ["--delay-ms", "-1"],
         "--disconnect-after": ["--disconnect-after", "0"],
+        "--counts-per-rev": ["--counts-per-rev", "0"],
         "not a symlink": ["--link", str(regular)],
     }
     base = ctrlbox_command("emulate")

@@ -271,3 +271,30 @@ def test_a_minute_of_lqr_at_250_hz(tmp_path, drop):
     if drop == "0":
         assert stats["missed_states"] == 0 and stats["crc_errors"] == 0
     assert s["return_mean"] > 0.99 * 60.0
+
+
+@pytest.mark.emulator_args("--initial", "upright", "--counts-per-rev", "8192")
+def test_the_state_filter_takes_the_encoder_resolution_the_device_reports(emulator):
+    """A rig with 8192-count encoders: its FURUTA_CONFIG sets the Kalman filter's measurement
+    noise (the quantization of one count), not the default rig's 2048 counts."""
+    import math
+
+    import numpy as np
+
+    from ctrlbox.hw.target import HwTarget
+    from ctrlbox.model import FurutaModel
+    from ctrlbox.targets.base import TargetConfig
+
+    options = {"zero": "device", "tlog": "none"}
+    target = HwTarget(
+        FurutaModel(), 1 / 250, TargetConfig(port=str(emulator.link_path), options=options)
+    )
+    try:
+        x = target.reset(np.zeros((1, 4)))
+        assert target.counts_per_rev == 8192
+        assert target._estimator.angle_std == pytest.approx(2 * math.pi / 8192 / math.sqrt(12))
+        assert (
+            abs(abs(float(np.asarray(x).reshape(-1)[1])) - math.pi) < 1e-3
+        )  # upright, read at 8192
+    finally:
+        target.close()
