@@ -43,10 +43,9 @@ import numpy as np
 
 from ctrlbox.hw import dialect
 from ctrlbox.hw.emulator_config import EmulatorConfig, EmulatorStats
-from ctrlbox.hw.link import DEVICE_SYSTEM_ID, FdStream, Link
+from ctrlbox.hw.link import DEVICE_SYSTEM_ID, PROTOCOL_VERSION, FdStream, Link, heartbeat
 from ctrlbox.loop import sleep_until
 
-PROTOCOL_VERSION = 1
 LOG_HEADER = "device_time_s,event,seq,voltage,enable\n"
 log = logging.getLogger(__name__)
 QUEUE_CAP = 3072  # bytes; the slave's queue length saturates at the line discipline's 4 KiB
@@ -414,7 +413,7 @@ class Emulator:
         self._link.send(msg)  # type: ignore[union-attr]
 
     def _send_heartbeat(self) -> None:
-        self._send(self.m.MAVLink_heartbeat_message(0, 8, 0, self._status(), 4, 3))
+        self._send(heartbeat(self.m, self._status()))
 
     def _send_fault(self, t_ns: int, code: int, text: str) -> None:
         detail = text.encode("ascii", "replace")[:40]

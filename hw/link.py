@@ -20,6 +20,22 @@ from ctrlbox.hw import dialect
 HOST_SYSTEM_ID = 255  # ground-station range, as MAVLink convention has it
 DEVICE_SYSTEM_ID = 1
 COMPONENT_ID = 1
+PROTOCOL_VERSION = 1  # of hw/furuta.xml: FURUTA_CONFIG.protocol_version (device.h has it too)
+MAVLINK_WIRE_VERSION = 3  # a heartbeat's mavlink_version: MAVLink's, not the dialect's
+
+
+def heartbeat(module: Any, status: int = 0) -> Any:
+    """The heartbeat both ends send (hw/PROTOCOL.md), by the generated enums' names: a generic
+    system, no autopilot, active; ``status`` (the device's FURUTA_STATUS flags, the host 0) in
+    ``custom_mode``."""
+    return module.MAVLink_heartbeat_message(
+        module.MAV_TYPE_GENERIC,
+        module.MAV_AUTOPILOT_INVALID,
+        0,  # base_mode: no MAV_MODE_FLAG applies
+        status,
+        module.MAV_STATE_ACTIVE,
+        MAVLINK_WIRE_VERSION,
+    )
 
 
 class Stream(Protocol):

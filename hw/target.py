@@ -35,7 +35,7 @@ import numpy as np
 
 from ctrlbox.controllers.base import ControllerError, bounded, parse_options
 from ctrlbox.estimators import KalmanRateEstimator, quantization_std
-from ctrlbox.hw.link import DEVICE_SYSTEM_ID, Link
+from ctrlbox.hw.link import DEVICE_SYSTEM_ID, PROTOCOL_VERSION, Link, heartbeat
 from ctrlbox.model import FurutaModel
 from ctrlbox.results import percentiles
 from ctrlbox.targets.base import TargetConfig, TargetError
@@ -156,7 +156,7 @@ class HwTarget:
 
     # ------------------------------------------------------------------ connection
     def _heartbeat(self) -> None:
-        self.link.send(self.module.MAVLink_heartbeat_message(0, 8, 0, 0, 4, 3))
+        self.link.send(heartbeat(self.module))
         self._last_heartbeat = time.monotonic()
 
     def _handshake(self) -> Any:
@@ -177,6 +177,12 @@ class HwTarget:
         )
 
     def _check_config(self, cfg: Any) -> None:
+        if cfg.protocol_version != PROTOCOL_VERSION:
+            raise TargetError(
+                f"the device speaks version {cfg.protocol_version} of ctrlbox's protocol, this "
+                f"host version {PROTOCOL_VERSION}: flash the firmware of this ctrlbox "
+                "(hw/firmware) or install the ctrlbox that matches the firmware"
+            )
         rate = 1.0 / self.dt
         if abs(cfg.rate_hz - rate) > 0.5:
             raise TargetError(

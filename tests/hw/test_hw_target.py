@@ -298,3 +298,19 @@ def test_the_state_filter_takes_the_encoder_resolution_the_device_reports(emulat
         )  # upright, read at 8192
     finally:
         target.close()
+
+
+def test_a_device_of_another_protocol_version_is_refused_in_one_line(emulator, monkeypatch):
+    """A host that expects version 2 meets a device (the emulator) of version 1."""
+    import ctrlbox.hw.target as hw_target
+    from ctrlbox.model import FurutaModel
+    from ctrlbox.targets.base import TargetConfig
+
+    monkeypatch.setattr(hw_target, "PROTOCOL_VERSION", 2)
+    options = {"zero": "device", "tlog": "none"}
+    config = TargetConfig(port=str(emulator.link_path), options=options)
+    with pytest.raises(hw_target.TargetError) as refused:
+        hw_target.HwTarget(FurutaModel(), 1 / 250, config).close()
+    message = str(refused.value)
+    assert "version 1" in message and "version 2" in message and "\n" not in message
+    assert "firmware" in message

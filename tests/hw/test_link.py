@@ -231,3 +231,28 @@ def test_a_tlog_is_never_appended_to(tmp_path):
     with pytest.raises(OSError):  # the refused link closed its stream
         os.write(write_end, b"x")
     os.close(read_end)
+
+
+def test_the_firmware_names_the_heartbeat_fields_as_the_generated_enums() -> None:
+    """device.h's heartbeat fields and protocol version against pymavlink's enums (minimal.xml,
+    generated into the dialect) and the host's constants: both ends send the same heartbeat."""
+    from ctrlbox.hw import link
+
+    header = (Path(ctrlbox.hw.__file__).parent / "firmware" / "src" / "device.h").read_text()
+    defines = dict(re.findall(r"^#define (\w+) (\d+)", header, flags=re.MULTILINE))
+    m = dialect.load()
+    assert int(defines["PROTOCOL_VERSION"]) == link.PROTOCOL_VERSION
+    assert int(defines["HEARTBEAT_MAVLINK_VERSION"]) == link.MAVLINK_WIRE_VERSION == 3
+    for name in ("MAV_TYPE_GENERIC", "MAV_AUTOPILOT_INVALID", "MAV_STATE_ACTIVE"):
+        assert int(defines[f"HEARTBEAT_{name}"]) == getattr(m, name), name
+    beat = link.heartbeat(m, status=m.FURUTA_STATUS_MOTOR_ENABLED)
+    assert (beat.type, beat.autopilot, beat.system_status) == (
+        m.MAV_TYPE_GENERIC,
+        m.MAV_AUTOPILOT_INVALID,
+        m.MAV_STATE_ACTIVE,
+    )
+    assert (beat.custom_mode, beat.base_mode, beat.mavlink_version) == (
+        m.FURUTA_STATUS_MOTOR_ENABLED,
+        0,
+        3,
+    )

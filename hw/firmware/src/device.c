@@ -58,11 +58,11 @@ static void send_heartbeat(const device_t *dev) {
     uint16_t flags = status_flags(dev);
     const uint8_t buf[MAVLINK_MSG_ID_HEARTBEAT_LEN] = {
         flags & 0xFF, flags >> 8, 0, 0, /* custom_mode, little-endian */
-        0,                              /* type: generic */
-        8,                              /* autopilot: invalid, not an autopilot */
-        0,                              /* base_mode */
-        4,                              /* system_status: active */
-        3,                              /* mavlink_version */
+        HEARTBEAT_MAV_TYPE_GENERIC,
+        HEARTBEAT_MAV_AUTOPILOT_INVALID, /* not an autopilot */
+        0,                               /* base_mode: no flag applies */
+        HEARTBEAT_MAV_STATE_ACTIVE,
+        HEARTBEAT_MAVLINK_VERSION,
     };
     memcpy(_MAV_PAYLOAD_NON_CONST(&tx_msg), buf, sizeof(buf));
     tx_msg.msgid = MAVLINK_MSG_ID_HEARTBEAT;

@@ -15,7 +15,13 @@
 
 #define DEVICE_SYSTEM_ID 1
 #define DEVICE_COMPONENT_ID 1
-#define PROTOCOL_VERSION 1
+#define PROTOCOL_VERSION 1 /* FURUTA_CONFIG.protocol_version: the host refuses another one */
+/* The heartbeat's fields by the names of MAVLink's minimal.xml, whose enums the C headers do not
+ * carry (tests/hw/test_link.py checks these values against pymavlink's generated enums). */
+#define HEARTBEAT_MAV_TYPE_GENERIC 0
+#define HEARTBEAT_MAV_AUTOPILOT_INVALID 8
+#define HEARTBEAT_MAV_STATE_ACTIVE 4
+#define HEARTBEAT_MAVLINK_VERSION 3 /* MAVLink's wire version, not the dialect's */
 /* FURUTA_FAULT_CODE values for board files, which do not include the generated headers
  * (device.c checks them against the dialect). */
 #define DEVICE_FAULT_OVERCURRENT 3
