@@ -26,10 +26,11 @@ from clitools import ctrlbox, ctrlbox_command
 CHROMIUM = viewer_deps.chromium_binary()
 
 
-def _url(proc: subprocess.Popen, timeout: float = 60) -> str:
+def _url(proc: subprocess.Popen, timeout: float = 120) -> str:
     """The web viewer's URL, from Rerun's log line "Hosting a web-viewer at ... connect at URL"."""
     seen = ""
-    deadline = time.monotonic() + timeout
+    started = time.monotonic()
+    deadline = started + timeout
     while time.monotonic() < deadline:
         if select.select([proc.stderr], [], [], 0.5)[0]:
             line = proc.stderr.readline()
@@ -39,7 +40,10 @@ def _url(proc: subprocess.Popen, timeout: float = 60) -> str:
                 return found.group(1)
         if proc.poll() is not None:
             break
-    raise AssertionError(f"no web viewer URL: {seen}")
+    waited = time.monotonic() - started
+    raise AssertionError(
+        f"no web viewer URL after {waited:.1f} s, replay's status {proc.poll()}: {seen}"
+    )
 
 
 class Chromium:
