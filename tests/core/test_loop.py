@@ -4,6 +4,7 @@ import time
 
 import numpy as np
 import pytest
+from slowcontroller import Sleepy
 
 from ctrlbox import FurutaModel
 from ctrlbox.controllers import ControlContext
@@ -222,22 +223,6 @@ def test_a_target_error_stops_the_motor_and_keeps_the_partial_run():
     assert len(result.episodes) == 1
     assert result.episodes[0].steps == 30 and result.episodes[0].terminated
     assert result.summary()["target_stats"] == {"reads": 31}
-
-
-class Sleepy:
-    """A controller made slow on purpose: each step sleeps ``seconds`` (longer than the period)."""
-
-    name = "sleepy"
-
-    def __init__(self, seconds: float) -> None:
-        self.seconds = seconds
-
-    def reset(self, batch_size: int = 1) -> None:
-        pass
-
-    def __call__(self, x: np.ndarray, reward: np.ndarray | None = None) -> np.ndarray:
-        time.sleep(self.seconds)
-        return np.zeros(x.shape[0])
 
 
 def test_a_slow_controller_on_the_real_time_sim_is_counted_and_warned_about():

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 from clitools import ctrlbox_command, env_wide
 from hwtools import REALTIME, Rig, cmdline, descendants, firmware_tools_missing
+from slowcontroller import Sleepy
 
 from ctrlbox import FurutaModel
 from ctrlbox.controllers import ControlContext
@@ -181,23 +182,6 @@ def test_a_stalled_mcu_bench_says_so_in_its_states_stats_and_stderr(tmp_path):
 
 
 # ---------------------------------------------------------------------------- keeping up
-class Sleepy:
-    """A controller made slow on purpose: each step sleeps ``seconds`` (longer than the period;
-    tests/core/test_loop.py has its twin for the loop on the sim target)."""
-
-    name = "sleepy"
-
-    def __init__(self, seconds: float) -> None:
-        self.seconds = seconds
-
-    def reset(self, batch_size: int = 1) -> None:
-        pass
-
-    def __call__(self, x: np.ndarray, reward: np.ndarray | None = None) -> np.ndarray:
-        time.sleep(self.seconds)
-        return np.zeros(x.shape[0])
-
-
 @REALTIME
 @pytest.mark.emulator_args("--initial", "upright")
 def test_a_slow_controller_on_the_rig_warns_in_the_summary_and_the_json(emulator, monkeypatch):
