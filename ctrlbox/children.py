@@ -9,55 +9,58 @@ a pseudo-terminal that the next emulator's ``--link`` then finds taken. Three la
 - on Linux the child asks the kernel for ``PR_SET_PDEATHSIG`` before it executes its program, so
   that it gets a signal (SIGTERM: it can still clean up) when its parent dies, even of SIGKILL,
   where no handler of the parent runs; a parent that died before the request is caught by
-  comparing ``getppid()``;
+  comparing ``getppid()``. The request is made by a small exec wrapper (:func:`dying_with_parent`),
+  a fresh interpreter that calls ``prctl`` and then executes the program in its place, not by a
+  ``preexec_fn``: that runs Python in the forked child of a process that may have other threads
+  (Rerun's reader leaves three, torch its own), and such a child can deadlock before it executes
+  anything (Python's documentation says so; ``replay --web`` hung so, printing nothing);
 - the parent forwards SIGINT and SIGTERM to the group and stops it in a ``finally``.
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import os
 import signal
 import subprocess
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
-PR_SET_PDEATHSIG = 1  # linux/prctl.h
+# Run by a fresh interpreter (-I -S: no site, no environment): the parent-death signal, the check
+# that the parent still lives, then the program in this process's place (same pid).
+_WRAPPER = """\
+import ctypes, os, sys
+sig, parent = int(sys.argv[1]), int(sys.argv[2])
+try:
+    ctypes.CDLL("libc.so.6").prctl(1, sig, 0, 0, 0)  # PR_SET_PDEATHSIG
+except (OSError, AttributeError):
+    pass
+if os.getppid() != parent:
+    os.kill(os.getpid(), sig)
+os.execv(sys.argv[3], sys.argv[3:])
+"""
 
 
-def _prctl() -> Any:
-    """libc's prctl, or None where there is none (not Linux)."""
+def dying_with_parent(argv: Sequence[str], sig: int = signal.SIGTERM) -> list[str]:
+    """``argv`` run so that it gets ``sig`` when this process dies (through the exec wrapper on
+    Linux; unchanged elsewhere). Raises FileNotFoundError here, as Popen would, when the program
+    is not found."""
+    import shutil
+
+    argv = [os.fspath(a) for a in argv]
+    program = shutil.which(argv[0])
+    if program is None:
+        raise FileNotFoundError(2, "No such file or directory", argv[0])
     if not sys.platform.startswith("linux"):
-        return None
-    try:  # glibc's soname; no find_library, which runs ldconfig in a subprocess
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-    except OSError:
-        libc = ctypes.CDLL(None, use_errno=True)  # the libc this process is linked with
-    return getattr(libc, "prctl", None)
+        return argv
+    wrapper = [sys.executable, "-I", "-S", "-c", _WRAPPER, str(int(sig)), str(os.getpid())]
+    return [*wrapper, program, *argv[1:]]
 
 
-def die_with_parent(sig: int = signal.SIGTERM) -> Callable[[], None]:
-    """A ``preexec_fn`` that makes the child get ``sig`` when this process dies.
-
-    Everything it needs is looked up here, before the fork: after it, the child only calls.
-    """
-    prctl = _prctl()
-    parent = os.getpid()
-
-    def preexec() -> None:
-        if prctl is not None:
-            prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
-        if os.getppid() != parent:  # the parent died before the request: as if it came
-            os.kill(os.getpid(), sig)
-
-    return preexec
-
-
-def child_options(sig: int = signal.SIGTERM) -> dict[str, Any]:
-    """``subprocess`` keyword arguments for a child that dies with this process (own group)."""
-    return {"preexec_fn": die_with_parent(sig), "process_group": 0}
+def child_options() -> dict[str, Any]:
+    """``subprocess`` keyword arguments for a child in its own process group."""
+    return {"process_group": 0}
 
 
 class Child:
@@ -70,7 +73,7 @@ class Child:
 
     def __init__(self, argv: Sequence[str], grace: float = 5.0, **popen: Any) -> None:
         self.grace = grace
-        self.proc = subprocess.Popen(list(argv), **child_options(), **popen)
+        self.proc = subprocess.Popen(dying_with_parent(argv), **child_options(), **popen)
         self.pid = self.proc.pid
 
     def __enter__(self) -> Child:

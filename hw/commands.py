@@ -252,7 +252,7 @@ def build_firmware(settings: dict[str, str], targets: tuple[str, ...] = ("firmwa
     import subprocess
     import sys
 
-    from ctrlbox.children import die_with_parent
+    from ctrlbox.children import dying_with_parent
 
     if not (FIRMWARE_DIR / "Makefile").exists():
         raise RuntimeError(
@@ -260,10 +260,11 @@ def build_firmware(settings: dict[str, str], targets: tuple[str, ...] = ("firmwa
             "installation has none"
         )
     tools = subprocess.run(
-        ["make", "-s", "--no-print-directory", "-C", str(FIRMWARE_DIR), "tools-ok"],
+        dying_with_parent(
+            ["make", "-s", "--no-print-directory", "-C", str(FIRMWARE_DIR), "tools-ok"]
+        ),
         capture_output=True,
         text=True,
-        preexec_fn=die_with_parent(),
     )
     if tools.returncode != 0:
         missing = (tools.stdout.strip() or tools.stderr.strip() or "make failed").splitlines()[-1]
@@ -275,20 +276,21 @@ def build_firmware(settings: dict[str, str], targets: tuple[str, ...] = ("firmwa
     build = f"build/emulate-{tag}"
     # mavgen runs in this Python: it has pymavlink, whichever environment ctrlbox runs from.
     args = [f"{k}={v}" for k, v in settings.items()] + [f"MAVGEN_PYTHON={sys.executable}"]
-    done = subprocess.run(
-        [
-            "make",
-            "-s",
-            "--no-print-directory",
-            "-C",
-            str(FIRMWARE_DIR),
-            f"BUILD={build}",
-            *args,
-            *targets,
-        ],
+    done = subprocess.run(  # make (not its compilers) dies with emulate
+        dying_with_parent(
+            [
+                "make",
+                "-s",
+                "--no-print-directory",
+                "-C",
+                str(FIRMWARE_DIR),
+                f"BUILD={build}",
+                *args,
+                *targets,
+            ]
+        ),
         capture_output=True,
         text=True,
-        preexec_fn=die_with_parent(),  # make (not its compilers) dies with emulate
     )
     if done.returncode != 0:
         lines = (done.stderr.strip() or done.stdout.strip() or "no output").splitlines()

@@ -240,7 +240,7 @@ def render_screenshot(
     from rerun.experimental import ViewerClient
 
     from ctrlbox.atomic import write_bytes
-    from ctrlbox.children import die_with_parent  # the viewer dies with replay, even of SIGKILL
+    from ctrlbox.children import dying_with_parent  # the viewer dies with replay, even of SIGKILL
 
     out = writable_output(out)
     port = _free_port()
@@ -255,12 +255,11 @@ def render_screenshot(
         tempfile.TemporaryFile("w+") as log,
     ):
         viewer = subprocess.Popen(
-            command,
+            dying_with_parent(command),
             stdout=subprocess.DEVNULL,
             stderr=log,
             stdin=subprocess.DEVNULL,
             env={**os.environ, "NO_COLOR": "1"},
-            preexec_fn=die_with_parent(),
         )
 
         def failed(exc: Exception | None = None) -> ReplayError:
@@ -365,7 +364,7 @@ def replay(
     import subprocess
 
     from ctrlbox.atomic import write_bytes
-    from ctrlbox.children import die_with_parent  # the viewer dies with replay, even of SIGKILL
+    from ctrlbox.children import dying_with_parent  # the viewer dies with replay, even of SIGKILL
 
     check_recording(path)
     if save is not None:
@@ -382,7 +381,7 @@ def replay(
     elif not has_display():
         raise ReplayError(NO_DISPLAY)
     # Its own process group, so whatever the viewer starts goes with it.
-    viewer = subprocess.Popen(command, preexec_fn=die_with_parent(), process_group=0)
+    viewer = subprocess.Popen(dying_with_parent(command), process_group=0)
     try:
         code = viewer.wait()
     except KeyboardInterrupt:  # the viewer got the terminal's Ctrl-C too

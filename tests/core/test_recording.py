@@ -258,11 +258,13 @@ def test_replay_runs_the_bundled_viewer_on_loopback(monkeypatch, rrd):
         """A viewer that exits 0 at once and leaves a process of its group behind (a real one)."""
 
         def __init__(self, command, **options):
-            calls.append(command)
-            # the viewer dies with the command (its preexec asks for the parent-death signal),
-            # in a group of its own that replay stops when the viewer is done
-            assert callable(options.get("preexec_fn")), options
-            assert options.get("process_group") == 0, options
+            # the viewer dies with the command: an exec wrapper asks for the parent-death signal
+            # (no preexec_fn, which can deadlock a child of a threaded process), and it runs in a
+            # group of its own that replay stops when the viewer is done
+            start = command.index(recording.viewer_executable())
+            assert command[:3] == [sys.executable, "-I", "-S"] and "PDEATHSIG" in command[4]
+            calls.append(command[start:])
+            assert "preexec_fn" not in options and options.get("process_group") == 0, options
             self.left = real_popen(["sleep", "60"], process_group=0)
             started.append(self.left)
             self.pid = self.left.pid

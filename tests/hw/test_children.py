@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from clitools import ctrlbox, ctrlbox_command, env_wide
@@ -97,3 +98,15 @@ def test_the_replay_viewer_dies_with_replay(tmp_path):
         if replay.poll() is None:
             replay.kill()
             replay.communicate()
+
+
+def test_no_child_runs_python_between_fork_and_exec():
+    """No ``preexec_fn`` in the package: in a process with other threads (Rerun's reader, torch)
+    Python code in the forked child can deadlock before the program starts (``replay --web``
+    once hung so); the parent-death signal comes from the exec wrapper instead."""
+    repo = Path(__file__).resolve().parents[2]
+    rooms = ("ctrlbox", "hw", "learned", "analysis")  # the package's sources (pyproject.toml)
+    sources = [p for room in rooms for p in (repo / room).rglob("*.py")]
+    assert len(sources) > 50
+    users = [str(p.relative_to(repo)) for p in sources if "preexec_fn=" in p.read_text("utf-8")]
+    assert users == []
