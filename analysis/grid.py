@@ -396,19 +396,16 @@ def run_cell(job: CellJob, on_epoch: Callable[[dict], None] | None = None) -> di
         unlock_cell(ckpt, lock)
 
 
-def _train_cell(job: CellJob, on_epoch: Callable[[dict], None] | None) -> dict[str, Any]:
-    """:func:`run_cell`'s work, the cell locked."""
-    import torch
+def _train_config(job: CellJob) -> Any:
+    """The TrainConfig of a job's cell (its checkpoint folder cleared where it holds none)."""
+    from ctrlbox.learned.train import TrainConfig
 
-    from ctrlbox.learned.train import TrainConfig, train
-
-    torch.set_num_threads(1)
     cell, budget = job.cell, job.budget
     ckpt = Path(job.checkpoint)
     resume = (ckpt / "config.json").is_file()
     if ckpt.exists() and not resume:  # a folder without a checkpoint: nothing to keep
         shutil.rmtree(ckpt)
-    cfg = TrainConfig(
+    return TrainConfig(
         model=cell["model"],
         dataset=job.dataset_id,
         out=str(ckpt),
@@ -424,59 +421,74 @@ def _train_cell(job: CellJob, on_epoch: Callable[[dict], None] | None) -> dict[s
         precision=job.precision,
         threads=1,
     )
+
+
+def _eval_batch(job: CellJob) -> int | None:
     # The released code evaluated one episode a forward pass; its DLSTM's recurrence runs across
     # the batch, so a batched evaluation would not be the released model's behaviour.
-    eval_batch = 1 if cell["compat"] == "release" else None
-    started = time.time()
-    total = budget["epochs"] * budget["steps_per_epoch"]
-    every = max(1, total // 10)
+    return 1 if job.cell["compat"] == "release" else None
 
-    first: list[tuple[int, float]] = []  # (step, time) of the first step this process trains
 
-    def progress(step: int, loss: float) -> None:  # a line per 10 %: the log shows it is alive
+class _Progress:
+    """A line per 10 % of a cell's (or pack's) training, with its pace; one per epoch."""
+
+    def __init__(self, name: str, budget: dict, on_epoch: Callable[[dict], None] | None) -> None:
+        self.name, self.budget, self.on_epoch = name, budget, on_epoch
+        self.total = budget["epochs"] * budget["steps_per_epoch"]
+        self.every = max(1, self.total // 10)
+        self.first: list[tuple[int, float]] = []  # (step, time) of the first step trained here
+
+    def step(self, step: int, loss: float) -> None:  # a line per 10 %: the log shows it lives
         now = time.perf_counter()
-        if not first:
-            first.append((step, now))
-        if step % every == 0:
+        if not self.first:
+            self.first.append((step, now))
+        if step % self.every == 0:
             print(
-                f"  {cell['id']}: step {step}/{total}, loss {loss:.5f}{pace(step, now)}",
+                f"  {self.name}: step {step}/{self.total}, loss {loss:.5f}{self.pace(step, now)}",
                 file=sys.stderr,
                 flush=True,
             )
 
-    def pace(step: int, now: float) -> str:
+    def pace(self, step: int, now: float) -> str:
         """``, 2.1 steps/s, ~29 min 10 s left`` from the steps this process trained (a resumed
         cell counts only those), or nothing before there are any."""
         from ctrlbox.cli_output import duration
 
-        step0, t0 = first[0]
+        step0, t0 = self.first[0]
         if step <= step0 or now <= t0:
             return ""
         rate = (step - step0) / (now - t0)
-        return f", {rate:.1f} steps/s, ~{duration((total - step) / rate)} left of its training"
+        left = duration((self.total - step) / rate)
+        return f", {rate:.1f} steps/s, ~{left} left of its training"
 
-    def epoch_done(row: dict) -> None:
+    def epoch(self, name: str, row: dict) -> None:
         print(
-            f"  {cell['id']}: epoch {row['epoch']}/{budget['epochs']}, return "
+            f"  {name}: epoch {row['epoch']}/{self.budget['epochs']}, return "
             f"{row['return_mean']:.3f} ± {row['return_std']:.3f}, "
             f"{row['steps_per_second']:.1f} steps/s",
             file=sys.stderr,
             flush=True,
         )
-        if on_epoch is not None:
-            on_epoch(row)
+        if self.on_epoch is not None:
+            self.on_epoch(row)
 
-    curve = train(
-        cfg, resume=resume, on_step=progress, on_epoch=epoch_done, eval_batch_size=eval_batch
-    )
-    last = curve[-1]
-    returns = last["returns"]
+
+def _write_result(
+    job: CellJob, curve: list[dict], started: float, pack: list[str] | None = None
+) -> dict[str, Any]:
+    """The cell's result file from its learning curve (written atomically); returned.
+
+    A cell trained in a pack says so: ``pack`` holds the pack's size and cells, and
+    ``train_cpu_seconds`` is the cell's share of the pack's CPU time (each epoch's rows carry
+    ``pack_size`` and the pack's ``pack_train_cpu_seconds``)."""
     import numpy as np
 
+    last = curve[-1]
+    returns = last["returns"]
     result = {
         "format": RESULT_FORMAT,
-        "cell": cell,
-        "budget": budget,
+        "cell": job.cell,
+        "budget": job.budget,
         "dataset": {"id": job.dataset_id, "sha256": job.dataset_sha256},
         "returns": returns,
         "mean": float(np.mean(returns)),
@@ -493,8 +505,125 @@ def _train_cell(job: CellJob, on_epoch: Callable[[dict], None] | None) -> dict[s
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime()),
         "wall_seconds_this_run": time.time() - started,
     }
+    if pack is not None:
+        result["pack"] = {"size": len(pack), "cells": pack}
     write_json(job.result_path, result, indent=1)
     return result
+
+
+def _train_cell(job: CellJob, on_epoch: Callable[[dict], None] | None) -> dict[str, Any]:
+    """:func:`run_cell`'s work, the cell locked."""
+    import torch
+
+    from ctrlbox.learned.train import train
+
+    torch.set_num_threads(1)
+    cfg = _train_config(job)
+    started = time.time()
+    progress = _Progress(job.cell["id"], job.budget, on_epoch)
+    curve = train(
+        cfg,
+        resume=(Path(cfg.out) / "config.json").is_file(),
+        on_step=progress.step,
+        on_epoch=lambda row: progress.epoch(job.cell["id"], row),
+        eval_batch_size=_eval_batch(job),
+    )
+    return _write_result(job, curve, started)
+
+
+def pack_key(job: CellJob) -> tuple:
+    """Cells with equal keys can train in one pack: the same model, model options, compat and
+    batch size, the same task (so the same observation and action sizes), budget, device and
+    precision; seeds and datasets differ."""
+    cell = job.cell
+    return (
+        cell["model"],
+        cell["compat"],
+        json.dumps(cell.get("model_options", {}), sort_keys=True),
+        int(cell.get("batch_size", 0)),
+        cell["task"],
+        json.dumps(job.budget, sort_keys=True),
+        job.device,
+        job.precision,
+    )
+
+
+def pack_jobs(jobs: Iterable[CellJob], size: int) -> list[tuple[CellJob, ...]]:
+    """The jobs in packs of at most ``size`` cells of one :func:`pack_key`, in the order of each
+    pack's first cell (``size`` 1: a pack a cell). Cells on CUDA are not packed."""
+    if size < 1:
+        raise ValueError(f"a pack holds at least one cell, got {size}")
+    groups: dict[tuple, list[CellJob]] = {}
+    for job in jobs:
+        key = pack_key(job) if job.device == "cpu" else (id(job),)
+        groups.setdefault(key, []).append(job)
+    packs = []
+    for group in groups.values():
+        packs += [tuple(group[i : i + size]) for i in range(0, len(group), size)]
+    return packs
+
+
+def run_pack(jobs: tuple[CellJob, ...] | list[CellJob]) -> list[dict[str, Any]]:
+    """Train and evaluate a pack of cells in this process as one ensemble
+    (:mod:`ctrlbox.learned.pack`), write each one's result file; the results, in ``jobs``' order.
+
+    Each cell is locked as :func:`run_cell` locks it; a cell another process holds, or that
+    another grid finished meanwhile, is left out (its result ``{"skipped": why}``) and the others
+    train. A pack of one is :func:`run_cell`.
+    """
+    if len(jobs) == 1:
+        return [run_cell(jobs[0])]
+    results: list[dict[str, Any] | None] = [None] * len(jobs)
+    locks: dict[int, int] = {}
+    try:
+        for i, job in enumerate(jobs):
+            ckpt = Path(job.checkpoint)
+            ckpt.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                locks[i] = lock_cell(ckpt)
+            except CellBusyError as busy:
+                results[i] = {"skipped": str(busy)}
+                continue
+            done = next((path for path in job.done_if if read_result(Path(path)) is not None), None)
+            if done is not None:
+                results[i] = {"skipped": f"another grid finished it meanwhile: {done}"}
+                unlock_cell(ckpt, locks.pop(i))
+                continue
+            if job.fresh and ckpt.exists():
+                shutil.rmtree(ckpt)
+        active = sorted(locks)
+        if active:
+            trained = _train_pack([jobs[i] for i in active])
+            for i, result in zip(active, trained, strict=True):
+                results[i] = result
+    finally:
+        for i, fd in locks.items():
+            unlock_cell(Path(jobs[i].checkpoint), fd)
+    return [r if r is not None else {"skipped": "not trained"} for r in results]
+
+
+def _train_pack(jobs: list[CellJob]) -> list[dict[str, Any]]:
+    """:func:`run_pack`'s work, its cells locked."""
+    import torch
+
+    from ctrlbox.learned.pack import train_pack
+
+    torch.set_num_threads(1)
+    cfgs = [_train_config(job) for job in jobs]
+    started = time.time()
+    ids = [job.cell["id"] for job in jobs]
+    progress = _Progress(f"pack of {len(jobs)} ({ids[0]}, ...)", jobs[0].budget, None)
+    curves = train_pack(
+        cfgs,
+        resume=True,  # each cell with a checkpoint goes on from it
+        on_step=lambda step, losses: progress.step(step, sum(losses) / len(losses)),
+        on_epoch=lambda i, row: progress.epoch(ids[i], row),
+        eval_batch_size=_eval_batch(jobs[0]),
+    )
+    return [
+        _write_result(job, curve, started, pack=ids)
+        for job, curve in zip(jobs, curves, strict=True)
+    ]
 
 
 # ---------------------------------------------------------------------- the grid

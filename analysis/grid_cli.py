@@ -38,6 +38,9 @@ from ctrlbox.analysis.grid_options import (
 from ctrlbox.cli_output import err_console, fail
 from ctrlbox.learned.train import DEFAULT_PRECISION, PRECISIONS
 
+# Cells a worker trains at once as one ensemble (``grid run --pack``), where they share a shape.
+DEFAULT_PACK = 3
+
 grid = typer.Typer(
     help="The experiment grid: datasets, training and evaluation cells, result files.",
     no_args_is_help=True,
@@ -120,6 +123,13 @@ def run_cmd(
     only: OnlyOpt = None,
     engine: Annotated[str, typer.Option(help="local (a process pool) or ray.")] = "local",
     workers: Annotated[int, typer.Option(min=1, help="Cells run at once (one core each).")] = 1,
+    pack: Annotated[
+        int,
+        typer.Option(
+            help="Up to this many cells of one model, shape and budget (seeds, datasets of one "
+            "task) train in one worker as one batched ensemble; 1: a cell a worker.",
+        ),
+    ] = DEFAULT_PACK,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "cpu",
     precision: PrecisionOpt = DEFAULT_PRECISION,
     ray_address: Annotated[
@@ -148,6 +158,8 @@ def run_cmd(
     uncommitted changes (changes to the result folders aside) unless --allow-dirty is given.
 
     A cell whose result exists is skipped; a killed grid resumes each cell at its last epoch.
+    Cells of one model, shape and budget train in packs (--pack) as one ensemble: each writes
+    its own checkpoint and result, as alone, with its share of the pack's CPU time.
     Two grids on the same folders share the work: a cell that another one trains is skipped.
     Run long grids at low priority: nice -n 19 ctrlbox grid run FILE --workers 2.
     Example: ctrlbox grid run experiments/paper.toml --budget quick --only expert
@@ -163,6 +175,8 @@ def run_cmd(
 
     if workers < 1:  # typer's min=1 says so first on the command line
         fail(f"--workers must be at least 1 (cells run at once), got {workers}")
+    if pack < 1:
+        fail(f"--pack must be at least 1 (cells a worker trains at once), got {pack}")
     if engine not in ("local", "ray"):
         fail(f"unknown engine {engine!r}; valid engines: local, ray")
     if ray_address and engine != "ray":
@@ -215,9 +229,14 @@ def run_cmd(
             f"[yellow]note:[/] --workers {workers} is more than the {cores} cores here: the cells "
             "share them (each trains on one thread)"
         )
+    from ctrlbox.analysis.grid import pack_jobs
+
+    packs = pack_jobs(jobs, pack)
+    packed = f" in {len(packs)} packs (--pack {pack})" if len(packs) < len(jobs) else ""
     err_console.print(
         f"{len(cells)} cells at budget {chosen.name} ({chosen.steps} steps each): "
-        f"{len(skipped)} done already, {len(jobs)} to run on {engine} with {workers} worker(s)"
+        f"{len(skipped)} done already, {len(jobs)} to run{packed} on {engine} with {workers} "
+        "worker(s)"
     )
     rows: list[tuple[str, str, str, str]] = []
     started = time.perf_counter()
@@ -244,7 +263,7 @@ def run_cmd(
 
     terminated_by = exit_on_sigterm()  # SIGTERM and SIGINT: the workers end, then the grid
     try:
-        run_jobs(jobs, engine, workers, ray_address, on_done)
+        run_jobs(jobs, engine, workers, ray_address, on_done, pack=pack)
     except KeyboardInterrupt:
         err_console.print(
             f"interrupted: {sum(r[1] == 'done' for r in rows)} cells finished and written; "

@@ -57,10 +57,13 @@ def run_jobs(
     workers: int = 1,
     ray_address: str | None = None,
     on_done: Done | None = None,
+    pack: int = 1,
 ) -> list[tuple[CellJob, dict[str, Any] | None, str | None]]:
     """Run ``jobs``; ``on_done(job, result, error)`` as each finishes. A failed cell is reported
     with its error and the others go on; a cell that another grid trains, or finished meanwhile,
-    is reported with the result ``{"skipped": why}``."""
+    is reported with the result ``{"skipped": why}``. ``pack``: up to that many cells of one
+    shape train in one worker as one ensemble (:func:`ctrlbox.analysis.grid.pack_jobs`); a pack's
+    cells finish together, and a failed pack reports its error for each."""
     done: list[tuple[CellJob, dict[str, Any] | None, str | None]] = []
 
     def finish(job: CellJob, result: dict[str, Any] | None, error: str | None) -> None:
@@ -72,22 +75,40 @@ def run_jobs(
         return done
     if engine not in ("local", "ray"):
         raise ValueError(f"unknown engine {engine!r}; valid engines: local, ray")
+    from ctrlbox.analysis.grid import pack_jobs
+
+    packs = pack_jobs(jobs, pack)
     with _watchdog():
         if engine == "local":
-            _run_local(jobs, workers, finish)
+            _run_local(packs, workers, finish)
         else:
-            _run_ray(jobs, workers, ray_address, finish)
+            _run_ray(packs, workers, ray_address, finish)
     return done
+
+
+def _finish_pack(
+    pack: tuple[CellJob, ...], get: Callable[[], list], finish: Done, cut: int | None = None
+) -> None:
+    """Report each cell of a finished pack: its result, or the pack's error (``cut`` to so many
+    characters)."""
+    try:
+        results = get()
+    except Exception as exc:  # one pack's failure must not stop the grid
+        for job in pack:
+            finish(job, None, f"{type(exc).__name__}: {str(exc)[:cut]}")
+        return
+    for job, result in zip(pack, results, strict=True):
+        finish(job, result, None)
 
 
 # ---------------------------------------------------------------------- local pool
 
 
-def _run_local(jobs: list[CellJob], workers: int, finish: Done) -> None:
+def _run_local(packs: list[tuple[CellJob, ...]], workers: int, finish: Done) -> None:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    from ctrlbox.analysis.grid import run_cell
+    from ctrlbox.analysis.grid import run_pack
 
     # Workers are started by submit(), in this (the main) thread: the kernel's parent-death
     # signal is tied to the thread that started a process.
@@ -98,13 +119,9 @@ def _run_local(jobs: list[CellJob], workers: int, finish: Done) -> None:
         initargs=(os.getpid(),),
     )
     try:
-        futures = {pool.submit(run_cell, job): job for job in jobs}
+        futures = {pool.submit(run_pack, pack): pack for pack in packs}
         for future in as_completed(futures):
-            job = futures[future]
-            try:
-                finish(job, future.result(), None)
-            except Exception as exc:  # one cell's failure must not stop the grid
-                finish(job, None, f"{type(exc).__name__}: {exc}")
+            _finish_pack(futures[future], future.result, finish)
     except BaseException:  # KeyboardInterrupt (SIGINT, SIGTERM) or a failure of our own
         for process in list((getattr(pool, "_processes", None) or {}).values()):
             with contextlib.suppress(OSError):
@@ -147,7 +164,9 @@ def end_with_parent(parent: int) -> None:
 # ---------------------------------------------------------------------- Ray
 
 
-def _run_ray(jobs: list[CellJob], workers: int, ray_address: str | None, finish: Done) -> None:
+def _run_ray(
+    packs: list[tuple[CellJob, ...]], workers: int, ray_address: str | None, finish: Done
+) -> None:
     try:
         import ray  # is it installed?
     except ImportError:
@@ -155,21 +174,17 @@ def _run_ray(jobs: list[CellJob], workers: int, ray_address: str | None, finish:
             "--engine ray needs Ray, which is not installed: pip install 'ctrlbox[analysis]' "
             "(or use --engine local)"
         ) from None
-    from ctrlbox.analysis.grid import run_cell
+    from ctrlbox.analysis.grid import run_pack
 
     with _local_ray(workers) if not ray_address else _cluster_ray(ray_address) as ray:
-        gpus = 1 if jobs[0].device == "cuda" else 0
-        remote = ray.remote(num_cpus=1, num_gpus=gpus, max_retries=0)(run_cell)
-        pending = {remote.remote(job): job for job in jobs}
+        gpus = 1 if packs[0][0].device == "cuda" else 0
+        remote = ray.remote(num_cpus=1, num_gpus=gpus, max_retries=0)(run_pack)
+        pending = {remote.remote(pack): pack for pack in packs}
         try:
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
-                for ref in ready:
-                    job = pending.pop(ref)
-                    try:
-                        finish(job, ray.get(ref), None)
-                    except Exception as exc:  # ray.exceptions.RayTaskError and kin
-                        finish(job, None, f"{type(exc).__name__}: {str(exc)[:300]}")
+                for ref in ready:  # RayTaskError and kin: reported for each of its cells
+                    _finish_pack(pending.pop(ref), lambda ref=ref: ray.get(ref), finish, 300)
         except BaseException:
             for ref in pending:
                 with contextlib.suppress(Exception):

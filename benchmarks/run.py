@@ -19,13 +19,23 @@ from bench_controllers import bench_controllers
 from bench_env import bench_env
 from bench_learned import bench_learned
 from bench_rollout import bench_rollout
+from bench_training import bench_training
 from timing import Row, format_table
+
+
+def learned(calls: int | None = None, train_steps: int = 0, quick: bool = False) -> list[Row]:
+    """The learned part: per-step latency (bench_learned.py), then training throughput, lone
+    cells against packs (bench_training.py, which times the lone training steps and the
+    references itself; ``train_steps`` > 0 adds bench_learned's own training rows)."""
+    rows = bench_learned(**({} if calls is None else {"calls": calls}), train_steps=train_steps)
+    return rows + bench_training(**({"repeats": 1, "sizes": (3,)} if quick else {}))
+
 
 PARTS = {
     "env": bench_env,
     "rollout": bench_rollout,
     "controllers": bench_controllers,
-    "learned": bench_learned,
+    "learned": learned,
 }
 
 
@@ -62,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         "env": dict(repeats=3),
         "rollout": dict(batch_sizes=(1, 100), repeats=3),
         "controllers": dict(calls=1000),
-        "learned": dict(calls=100, train_steps=2),
+        "learned": dict(calls=100, quick=True),
     }
     for part in PARTS:
         if part in only:

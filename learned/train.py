@@ -118,24 +118,71 @@ def keep_freed_memory() -> bool:
     return bool(mallopt(m_mmap_threshold, 32 << 20)) and bool(mallopt(m_trim_threshold, 1 << 30))
 
 
-def train(
-    cfg: TrainConfig,
-    resume: bool = False,
-    on_step: Callable[[int, float], None] | None = None,
-    on_epoch: Callable[[dict], None] | None = None,
-    eval_batch_size: int | None = None,
-    on_eval: Callable[[int], None] | None = None,
-) -> list[dict]:
-    """Train, evaluate after each epoch, checkpoint; return the learning curve (one row an epoch).
+@dataclass
+class Run:
+    """One cell's training as :func:`train` sets it up (:func:`prepare`): its data, model,
+    optimizer, sampler and progress. :mod:`ctrlbox.learned.pack` trains several at once."""
 
-    ``on_step(step, loss)`` and ``on_epoch(row)`` report progress (the CLI's progress bar);
-    ``on_eval(epoch)`` is called when an epoch's steps are done and its evaluation begins.
-    ``eval_batch_size`` episodes are simulated at once (default: all of them); 1 evaluates one
-    episode a forward pass, as the released code did. Each row keeps the episode returns.
-    """
+    cfg: TrainConfig
+    device: str
+    precision: str
+    info: dict
+    norm: Any
+    target_return: float
+    model: Any
+    model_cfg: Any
+    sampler: Any
+    optimizer: Any
+    scheduler: Any
+    batch_size: int
+    curve: list[dict]
+    step: int
+
+    @property
+    def out(self) -> Path:
+        return Path(self.cfg.out)
+
+    def meta(self) -> dict:
+        return {
+            "task": self.info["task"],
+            "dataset_id": self.cfg.dataset,
+            **self.norm.to_json(),
+            "target_return": self.target_return,
+            "step": self.step,
+            "train_config": asdict(self.cfg),
+        }
+
+    def training_state(self, torch_rng: Any) -> dict:
+        """What ``--resume`` needs; ``torch_rng``: the state of the generator dropout draws from."""
+        return {
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "sampler_rng": json.dumps(self.sampler.rng.bit_generator.state),
+            "torch_rng": torch_rng,
+            "learning_curve": json.dumps(self.curve),
+        }
+
+    def save(self, torch_rng: Any, curve: bool = False) -> None:
+        """Write the checkpoint (atomically) and, with ``curve``, ``learning_curve.json``."""
+        from ctrlbox.learned.checkpoint import save_checkpoint
+
+        self.model.eval()
+        state = self.training_state(torch_rng)
+        save_checkpoint(
+            self.out, self.model.cpu(), self.model_cfg, self.meta(), training_state=state
+        )
+        self.model.to(self.device)
+        if curve:
+            write_json(self.out / "learning_curve.json", self.curve, indent=1)
+
+
+def prepare(cfg: TrainConfig, resume: bool = False) -> Run:
+    """Load the data, build the model (torch seeded with ``cfg.seed`` first), the sampler and the
+    optimizer; with ``resume``, restore them from the checkpoint in ``cfg.out`` (torch's generator
+    too). Leaves torch's CPU generator where the first training step's dropout draws from it."""
     import torch
 
-    from ctrlbox.learned.checkpoint import load_checkpoint, load_training_state, save_checkpoint
+    from ctrlbox.learned.checkpoint import load_checkpoint, load_training_state
     from ctrlbox.learned.datasets import dataset_info, load_episodes
     from ctrlbox.learned.models import make_model
     from ctrlbox.learned.sampling import (
@@ -192,79 +239,101 @@ def train(
         sampler.rng.bit_generator.state = json.loads(state["sampler_rng"])
         torch.set_rng_state(state["torch_rng"])
         curve, step = json.loads(state["learning_curve"]), int(meta["step"])
+    return Run(
+        cfg, device, precision, info, norm, target_return, model, model_cfg, sampler, optimizer,
+        scheduler, batch_size, curve, step,
+    )  # fmt: skip
 
-    def meta_now() -> dict:
-        return {
-            "task": info["task"],
-            "dataset_id": cfg.dataset,
-            **norm.to_json(),
-            "target_return": target_return,
-            "step": step,
-            "train_config": asdict(cfg),
-        }
 
-    def training_state() -> dict:
-        return {
-            "optimizer": optimizer.state_dict(),
-            "scheduler": scheduler.state_dict(),
-            "sampler_rng": json.dumps(sampler.rng.bit_generator.state),
-            "torch_rng": torch.get_rng_state(),
-            "learning_curve": json.dumps(curve),
-        }
+def evaluation_row(
+    run: Run,
+    epoch: int,
+    losses: list[float],
+    train_s: float,
+    train_cpu_s: float,
+    eval_batch_size: int | None = None,
+) -> dict:
+    """Evaluate the checkpoint of ``run`` after ``epoch`` (0-based); its learning-curve row."""
+    cfg = run.cfg
+    eval_started = time.perf_counter()
+    returns = evaluate_checkpoint(  # a DLSTM in the paper's window mode, not streaming
+        run.out,
+        run.info["task"],
+        cfg.eval_episodes,
+        seed=10_000 + epoch,
+        batch_size=eval_batch_size,
+        options={"streaming": False},
+    )
+    return {
+        "epoch": epoch + 1,
+        "step": run.step,
+        "loss": float(np.mean(losses)),
+        "return_mean": float(np.mean(returns)),
+        "return_std": float(np.std(returns)),
+        "train_seconds": train_s,
+        "train_cpu_seconds": train_cpu_s,
+        "eval_seconds": time.perf_counter() - eval_started,
+        "steps_per_second": cfg.steps_per_epoch / train_s,
+        "precision": run.precision,
+        "returns": [float(r) for r in returns],
+        # the loss curve inside the epoch: means over blocks of LOSS_BLOCK steps
+        "loss_blocks": [
+            float(np.mean(losses[i : i + LOSS_BLOCK])) for i in range(0, len(losses), LOSS_BLOCK)
+        ],
+    }
 
-    first_epoch = step // cfg.steps_per_epoch
+
+def train(
+    cfg: TrainConfig,
+    resume: bool = False,
+    on_step: Callable[[int, float], None] | None = None,
+    on_epoch: Callable[[dict], None] | None = None,
+    eval_batch_size: int | None = None,
+    on_eval: Callable[[int], None] | None = None,
+) -> list[dict]:
+    """Train, evaluate after each epoch, checkpoint; return the learning curve (one row an epoch).
+
+    ``on_step(step, loss)`` and ``on_epoch(row)`` report progress (the CLI's progress bar);
+    ``on_eval(epoch)`` is called when an epoch's steps are done and its evaluation begins.
+    ``eval_batch_size`` episodes are simulated at once (default: all of them); 1 evaluates one
+    episode a forward pass, as the released code did. Each row keeps the episode returns.
+    Several cells of one model and budget can train in one process: :mod:`ctrlbox.learned.pack`.
+    """
+    import torch
+
+    run = prepare(cfg, resume)
+    model = run.model
+    first_epoch = run.step // cfg.steps_per_epoch
     for epoch in range(first_epoch, cfg.epochs):
         model.train()
         losses = []
         started, cpu_started = time.perf_counter(), time.process_time()
         for _ in range(cfg.steps_per_epoch):
-            batch = sampler.batch(batch_size)
+            batch = run.sampler.batch(run.batch_size)
             losses.append(
-                train_step(model, optimizer, scheduler, batch, cfg.grad_clip, device, precision)
+                train_step(
+                    model,
+                    run.optimizer,
+                    run.scheduler,
+                    batch,
+                    cfg.grad_clip,
+                    run.device,
+                    run.precision,
+                )
             )
-            step += 1
+            run.step += 1
             if on_step is not None:
-                on_step(step, losses[-1])
+                on_step(run.step, losses[-1])
         train_s, train_cpu_s = time.perf_counter() - started, time.process_time() - cpu_started
-        model.eval()
-        save_checkpoint(out, model.cpu(), model_cfg, meta_now(), training_state=training_state())
-        model.to(device)
+        run.save(torch.get_rng_state())
         if on_eval is not None:
             on_eval(epoch + 1)
-        eval_started = time.perf_counter()
-        returns = evaluate_checkpoint(  # a DLSTM in the paper's window mode, not streaming
-            out,
-            info["task"],
-            cfg.eval_episodes,
-            seed=10_000 + epoch,
-            batch_size=eval_batch_size,
-            options={"streaming": False},
-        )
-        row = {
-            "epoch": epoch + 1,
-            "step": step,
-            "loss": float(np.mean(losses)),
-            "return_mean": float(np.mean(returns)),
-            "return_std": float(np.std(returns)),
-            "train_seconds": train_s,
-            "train_cpu_seconds": train_cpu_s,
-            "eval_seconds": time.perf_counter() - eval_started,
-            "steps_per_second": cfg.steps_per_epoch / train_s,
-            "precision": precision,
-            "returns": [float(r) for r in returns],
-            # the loss curve inside the epoch: means over blocks of LOSS_BLOCK steps
-            "loss_blocks": [
-                float(np.mean(losses[i : i + LOSS_BLOCK]))
-                for i in range(0, len(losses), LOSS_BLOCK)
-            ],
-        }
-        curve.append(row)
-        save_checkpoint(out, model.cpu(), model_cfg, meta_now(), training_state=training_state())
-        model.to(device)
-        write_json(out / "learning_curve.json", curve, indent=1)
+        row = evaluation_row(run, epoch, losses, train_s, train_cpu_s, eval_batch_size)
+        run.curve.append(row)
+        run.save(torch.get_rng_state(), curve=True)
         if on_epoch is not None:
             on_epoch(row)
-    return curve
+    return run.curve
 
 
 def train_step(

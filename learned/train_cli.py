@@ -135,6 +135,24 @@ def _parse_model_options(items: list[str] | None) -> dict[str, Any]:
     return options
 
 
+def _parse_seeds(text: str) -> list[int]:
+    """``--seeds 0,1,2``: distinct seeds in TrainConfig.seed's range, in the order given."""
+    low, high, _ = RULES["seed"]
+    seeds: list[int] = []
+    for item in text.split(","):
+        item = item.strip()
+        try:
+            seed = int(item)
+        except ValueError:
+            fail(f"--seeds takes integers separated by commas (e.g. 0,1,2), got {item!r}")
+        if not low <= seed <= high:
+            fail(f"--seeds: each seed must be in [{low}, {high}], got {seed}")
+        if seed in seeds:
+            fail(f"--seeds names seed {seed} twice")
+        seeds.append(seed)
+    return seeds
+
+
 def _check_model_options(kind: str, task: str, options: dict[str, Any]) -> None:
     """Build the model's config now, so that a wrong --model-option fails before any step."""
     from ctrlbox.learned.models import MODELS, make_config
@@ -212,6 +230,8 @@ def _train(**values: Any) -> None:
     from ctrlbox.learned.train import train as run_training
 
     resume = values.pop("resume")
+    seeds_text = values.pop("seeds")
+    seeds = None if seeds_text is None else _parse_seeds(seeds_text)
     values["model_options"] = _parse_model_options(values.pop("model_options"))
     if values["model"] not in MODELS:
         fail(f"unknown model {values['model']!r}; valid models: {', '.join(MODELS)}")
@@ -229,6 +249,11 @@ def _train(**values: Any) -> None:
     if note:  # bf16 (the default) on a CPU without AVX-512 bf16 or AMX
         err_console.print(f"[yellow]note:[/] {note}")
     _check_model_options(cfg.model, task, cfg.model_options)
+    if seeds is not None:
+        if cfg.seed != 0:
+            fail("give --seed or --seeds, not both (--seeds 0,1,2 trains those seeds)")
+        _train_seeds(cfg, seeds, resume, task, device)
+        return
     _check_out(out, resume, cfg, task)
 
     budget = cfg.epochs * cfg.steps_per_epoch
@@ -283,6 +308,73 @@ def _train(**values: Any) -> None:
     typer.echo(json.dumps(curve[-1] if curve else {}))
 
 
+def _train_seeds(cfg: Any, seeds: list[int], resume: bool, task: str, device: str) -> None:
+    """``--seeds``: one cell a seed, OUT/sSEED, trained as one pack (ctrlbox.learned.pack)."""
+    from ctrlbox.cli_output import progress_bar
+    from ctrlbox.learned.checkpoint import CheckpointError
+    from ctrlbox.learned.pack import PackError, train_pack
+
+    out = Path(cfg.out)
+    if out.exists() and not out.is_dir():
+        fail(f"--out {out} is a file, not a folder for the seeds' checkpoints: choose another")
+    if (out / "config.json").exists():
+        fail(f"--out {out} is a checkpoint; --seeds writes one folder a seed in it: choose another")
+    cfgs = [dataclasses.replace(cfg, seed=seed, out=str(out / f"s{seed}")) for seed in seeds]
+    saved = [(Path(c.out) / "config.json").is_file() for c in cfgs]
+    if resume and not any(saved):
+        fail(f"--resume: no checkpoint in {out}/s{{{','.join(map(str, seeds))}}} to continue")
+    for c, has in zip(cfgs, saved, strict=True):  # a seed with no epoch saved starts afresh
+        _check_out(Path(c.out), resume and has, c, task)
+    budget = cfg.epochs * cfg.steps_per_epoch
+    if cfg.warmup_steps > budget:
+        err_console.print(
+            f"[yellow]note:[/] the warm-up ({cfg.warmup_steps} steps) is longer than the budget "
+            f"({budget}): try --warmup-steps {max(1, budget // 6)}"
+        )
+
+    def on_epoch(i: int, row: dict) -> None:
+        err_console.print(
+            f"s{seeds[i]} epoch {row['epoch']}: step {row['step']}, loss {row['loss']:.5f}, "
+            f"return {row['return_mean']:.3f} ± {row['return_std']:.3f} "
+            f"({row['steps_per_second']:.1f} steps/s, pack of {row.get('pack_size', 1)})"
+        )
+
+    err_console.print(
+        f"training {cfg.model} on {cfg.dataset}, seeds {', '.join(map(str, seeds))} as one "
+        f"pack: {cfg.epochs} epochs of {cfg.steps_per_epoch} steps on {device}",
+        highlight=False,
+    )
+    again = shlex.join(["ctrlbox", *[a for a in sys.argv[1:] if a != "--resume"], "--resume"])
+    try:
+        with progress_bar(
+            "training",
+            budget,
+            fields={"loss": ".4f"},
+            transient=False,
+            every_s=PROGRESS_EVERY_S,
+            rate="steps",
+            part=("epoch", cfg.steps_per_epoch),
+        ) as bar:
+            curves = train_pack(
+                cfgs,
+                resume=resume,
+                on_step=lambda n, losses: bar(n, loss=sum(losses) / len(losses)),
+                on_epoch=on_epoch,
+            )
+    except KeyboardInterrupt:
+        fail(f"interrupted: each seed's last finished epoch is saved; continue: {again}", code=130)
+    except (ValueError, FileNotFoundError, CheckpointError, PackError) as exc:
+        fail(str(exc))
+    except OSError as exc:
+        fail(f"training stopped: {exc.strerror or exc}; continue: {again}", code=1)
+    err_console.print(f"checkpoints: {', '.join(c.out for c in cfgs)}")
+    last = [
+        {"seed": c.seed, "out": c.out, **(curve[-1] if curve else {})}
+        for c, curve in zip(cfgs, curves, strict=True)
+    ]
+    typer.echo(json.dumps(last))
+
+
 def _build_train() -> Any:
     """The ``train`` command, its options generated from TrainConfig's fields."""
     from ctrlbox.learned.train import TrainConfig
@@ -309,6 +401,17 @@ def _build_train() -> Any:
                 annotation=annotations[f.name],
             )
         )
+    seeds_option = typer.Option(
+        "--seeds",
+        help="Seeds to train as one pack (one process, one batched ensemble), e.g. 0,1,2: "
+        "a checkpoint folder OUT/sSEED each, the same as --seed SEED alone would train.",
+    )
+    annotations["seeds"] = Annotated[str | None, seeds_option]
+    params.append(
+        inspect.Parameter(
+            "seeds", inspect.Parameter.KEYWORD_ONLY, default=None, annotation=annotations["seeds"]
+        )
+    )
     resume_option = typer.Option("--resume", help="Continue the run in --out.")
     annotations["resume"] = Annotated[bool, resume_option]
     params.append(
