@@ -1,8 +1,10 @@
 """Learned policies: per-step latency through the controller adapter, and training speed.
 
-Latency: batch 1, one thread, the paper's configs (K = 20), p50 and p99 over single calls, for
-BC, DLSTM (window and streaming) and DT with torch and with ONNX Runtime, through the same
-adapter ``ctrlbox run`` uses (observation mapping, normalization, ring buffers included). The
+Latency: batch 1, one thread, the paper's configs (K = 20), p50, p99 and max over 10,000 single
+calls each, for BC, DLSTM (window and streaming) and DT with torch and with ONNX Runtime, through
+the same adapter ``ctrlbox run`` uses (observation mapping, normalization, ring buffers
+included), beside the p99 targets, and what each tail is made of (timing.TailProbe: CPU time,
+context switches, page faults, collections). The
 references run in the same rounds, interleaved with ctrlbox's rows so a slow phase of a shared
 machine slows all of them: a DT built on ``transformers.GPT2Model`` as the original code builds
 it (``gpt2_dt.py``, fed the same window), and the LSTM fed as the released code feeds it (a
@@ -20,10 +22,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-from timing import Row, Stat, interleave, time_rows
+from timing import Row, Stat, TailProbe, interleave, time_rows
 
-CALLS = 1000
-ROUND = 25  # calls of one row before the next row's: rows interleave in rounds
+CALLS = 10_000  # steps of each ctrlbox controller: its p99 and max from 10,000 steps
+REF_CALLS = 1_000  # steps of each reference, model-only and machine row
+ROUNDS = 20  # rows interleave in rounds, each row's steps of a round back to back
 TRAIN_STEPS = 10
 P99_TARGETS_MS = {"bc": 0.05, "dlstm": 1.0, "dt": 1.0, "dlstm streaming": 0.1}  # architecture.md
 LATENCY: list[dict] = []  # per-step latency rows of the last run, for `run.py --save`
@@ -153,30 +156,42 @@ def bench_latency(calls: int = CALLS) -> list[Row]:
                             c.model.act(*c._tensor_windows[i])
 
                     steps[f"model only: {kind} (torch)"] = model_only
-        ms = {name: np.empty(calls) for name in steps}
-        for start in range(0, calls, ROUND):  # interleaved rounds
+        # Interleaved rounds: a slow phase of the machine slows every row. Within a round a row
+        # runs back to back, so only its first step of a round (1 in 500) comes after another
+        # model streamed its weights through the caches; that step's median is printed apart.
+        ref_calls = max(ROUNDS, calls // 10)
+        counts = {n: calls if n in controllers and "ref" not in n else ref_calls for n in steps}
+        probes = {name: TailProbe(counts[name]) for name in steps}
+        for r in range(ROUNDS):
             for name, step in steps.items():
-                for j in range(start, min(start + ROUND, calls)):
-                    t0 = time.perf_counter_ns()
-                    step()
-                    ms[name][j] = (time.perf_counter_ns() - t0) / 1e6
-        rows = _latency_report(ms, controllers, calls)
+                n, probe = counts[name], probes[name]
+                for j in range(r * n // ROUNDS, (r + 1) * n // ROUNDS):
+                    probe.call(j, step)
+        ms = {name: probe.wall / 1e6 for name, probe in probes.items()}
+        cold = {
+            name: float(np.median([ms[name][r * counts[name] // ROUNDS] for r in range(ROUNDS)]))
+            for name in steps
+        }
+        rows = _latency_report(ms, controllers, counts, probes, cold)
         _where_the_time_goes(ms, controllers)
     return rows
 
 
-def _latency_report(ms: dict, controllers: dict, calls: int) -> list[Row]:
+def _latency_report(
+    ms: dict, controllers: dict, counts: dict, probes: dict, cold: dict
+) -> list[Row]:
     refs = {"dt": "ref: dt GPT2Model (torch)", "dlstm": "ref: dlstm release (torch)"}
-    lines = [("measurement", "p50 ms", "p99 ms", "target p99", "", "p50 / ref", "p99 / ref")]
+    head = ("measurement", "steps", "p50 ms", "p99 ms", "max ms", "target p99", "")
+    lines = [(*head, "p50 / ref", "p99 / ref")]
     rows = []
     for name, values in ms.items():
         if name.startswith("model only"):
             continue
-        if name.startswith("machine"):
-            p50, p99 = _percentiles(values)
-            lines.append((name, f"{p50:.3f}", f"{p99:.3f}", "", "", "", ""))
-            continue
         p50, p99 = _percentiles(values)
+        top = f"{values.max():.3f}"
+        if name.startswith("machine"):
+            lines.append((name, str(counts[name]), f"{p50:.3f}", f"{p99:.3f}", top, "", "", "", ""))
+            continue
         kind = name.split()[0]
         target_key = "dlstm streaming" if "streaming" in name else kind
         target = P99_TARGETS_MS.get(target_key) if not name.startswith("ref") else None
@@ -187,16 +202,24 @@ def _latency_report(ms: dict, controllers: dict, calls: int) -> list[Row]:
             q50, q99 = _percentiles(ms[ref])
             r50, r99 = f"{p50 / q50:.2f}", f"{p99 / q99:.2f}"
         lines.append(
-            (name, f"{p50:.3f}", f"{p99:.3f}", "" if target is None else f"≤ {target:g}",
-             verdict, r50, r99)
+            (name, str(counts[name]), f"{p50:.3f}", f"{p99:.3f}", top,
+             "" if target is None else f"≤ {target:g}", verdict, r50, r99)
         )  # fmt: skip
         if not name.startswith("ref"):
             runtime = name[name.index("(") + 1 : -1]
             model = name[: name.index(" (")].replace(" window", "")  # the report's names
             LATENCY.append(
-                {"model": model, "runtime": runtime, "p50_ms": p50, "p99_ms": p99, "calls": calls}
+                {
+                    "model": model,
+                    "runtime": runtime,
+                    "p50_ms": p50,
+                    "p99_ms": p99,
+                    "calls": counts[name],
+                }
             )
-        note = f"p99 {p99:.3f} ms" + (f" (target ≤ {target:g}: {verdict})" if target else "")
+        note = f"p99 {p99:.3f} max {top} ms"
+        if target:
+            note += f" (target ≤ {target:g}: {verdict})"
         rows.append(Row("learned step", name, "ms/step", Stat.of(values), note=note))
     widths = [max(len(line[i]) for line in lines) for i in range(len(lines[0]))]
     print("\nPer control step, batch 1, one thread, through the adapter (refs: same rounds):")
@@ -209,7 +232,37 @@ def _latency_report(ms: dict, controllers: dict, calls: int) -> list[Row]:
         dt, dlstm = (f"dt ({runtime})", f"dlstm window ({runtime})")
         ratio = np.median(ms[dt]) / np.median(ms[dlstm])
         print(f"DT/DLSTM per-step time ratio ({runtime}, p50): {ratio:.2f}")
+    _tail_anatomy(probes, cold)
     return rows
+
+
+def _tail_anatomy(probes: dict, cold: dict) -> None:
+    """What each row's tail is made of (timing.TailProbe), and its step after other models."""
+    print(
+        "\nWhat the tail is made of (tail: the steps above p99; switched: an involuntary context"
+        " switch in the step; off CPU: wall - this thread's CPU time; cold: the median first"
+        " step of a round, after the other rows ran):"
+    )
+    head = ("measurement", "cpu p50", "cpu p99", "tail switched", "tail gc", "tail faults",
+            "tail off CPU", "cold p50", "gc / faults / blocks a step")  # fmt: skip
+    lines = [head]
+    for name, probe in probes.items():
+        if name.startswith("model only"):
+            continue
+        t = probe.summary()
+        lines.append(
+            (name, f"{t['cpu_p50']:.1f} µs", f"{t['cpu_p99']:.1f} µs",
+             f"{t['tail_switched']:.0%}", f"{t['tail_gc']:.0%}", f"{t['tail_faults']:.0%}",
+             f"{t['tail_off_cpu']:.1f} µs", f"{cold[name] * 1e3:.1f} µs",
+             f"{t['collections']:.0f} ({t['gc_ms']:.1f} ms) / {t['faults_per_call']:.2g} / "
+             f"{t['blocks_per_call']:.0f}")
+        )  # fmt: skip
+    widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
+    for k, line in enumerate(lines):
+        print("  ".join(c.ljust(w) if j == 0 else c.rjust(w) for j, (c, w) in
+                        enumerate(zip(line, widths, strict=True))).rstrip())  # fmt: skip
+        if k == 0:
+            print("  ".join("-" * w for w in widths))
 
 
 def _where_the_time_goes(ms: dict, controllers: dict) -> None:

@@ -158,3 +158,82 @@ def format_table(rows: list[Row]) -> str:
 
 def _num(x: float) -> str:
     return f"{x:.0f}" if abs(x) >= 1000 else f"{x:.3g}"
+
+
+# --------------------------------------------------------------------------- latency tails
+_GC = {"collections": 0, "ns": 0, "start": 0}
+
+
+def _gc_callback(phase: str, info: dict) -> None:
+    if phase == "start":
+        _GC["start"] = time.perf_counter_ns()
+    else:
+        _GC["collections"] += 1
+        _GC["ns"] += time.perf_counter_ns() - _GC["start"]
+
+
+class TailProbe:
+    """Per-call wall time of a step, and what happened during each call, to say what a latency
+    tail is made of: this thread's CPU time (``time.thread_time_ns``: the rest of the wall time
+    the thread was not running), involuntary context switches and minor page faults
+    (``getrusage(RUSAGE_THREAD)``), garbage collections (``gc.callbacks``) and the net Python
+    blocks allocated (``sys.getallocatedblocks``). The probes are read outside the timed window,
+    which holds the call alone."""
+
+    def __init__(self, n: int) -> None:
+        import resource
+
+        self._rusage = lambda: resource.getrusage(resource.RUSAGE_THREAD)
+        self.wall = np.zeros(n)
+        self.cpu = np.zeros(n)
+        self.switches = np.zeros(n)
+        self.faults = np.zeros(n)
+        self.gc = np.zeros(n)
+        self.gc_ns = np.zeros(n)
+        self.blocks = np.zeros(n)
+        if _gc_callback not in gc.callbacks:
+            gc.callbacks.append(_gc_callback)
+        for i in range(min(n, 50)):  # the probe's own blocks (its rusage records, its ints)
+            self.call(i, lambda: None)
+        self._own_blocks = float(np.median(self.blocks[: min(n, 50)]))
+
+    def call(self, i: int, fn: Callable[[], object]) -> None:
+        """Call ``fn`` once as call ``i``."""
+        clock, cpu = time.perf_counter_ns, time.thread_time_ns
+        r0, b0, g0, gns0 = self._rusage(), sys.getallocatedblocks(), _GC["collections"], _GC["ns"]
+        c0 = cpu()
+        t0 = clock()
+        fn()
+        t1 = clock()
+        c1 = cpu()
+        r1, b1 = self._rusage(), sys.getallocatedblocks()
+        self.wall[i], self.cpu[i] = t1 - t0, c1 - c0
+        self.switches[i] = r1.ru_nivcsw - r0.ru_nivcsw
+        self.faults[i] = r1.ru_minflt - r0.ru_minflt + r1.ru_majflt - r0.ru_majflt
+        self.gc[i], self.gc_ns[i] = _GC["collections"] - g0, _GC["ns"] - gns0
+        self.blocks[i] = b1 - b0
+
+    def summary(self) -> dict[str, float]:
+        """Wall p50 / p99 / max and CPU p50 / p99 (µs); of the calls above the wall p99 (the
+        tail): the share with an involuntary context switch, with a collection, with a page
+        fault, and their median time off the CPU (wall - CPU, µs); over all calls: collections,
+        page faults and net blocks allocated a call."""
+        wall, cpu = self.wall / 1e3, self.cpu / 1e3
+        p99 = np.percentile(wall, 99)
+        tail = wall > p99
+        n = max(int(tail.sum()), 1)
+        return {
+            "p50": float(np.median(wall)),
+            "p99": float(p99),
+            "max": float(wall.max()),
+            "cpu_p50": float(np.median(cpu)),
+            "cpu_p99": float(np.percentile(cpu, 99)),
+            "tail_switched": float((self.switches[tail] > 0).sum() / n),
+            "tail_gc": float((self.gc[tail] > 0).sum() / n),
+            "tail_faults": float((self.faults[tail] > 0).sum() / n),
+            "tail_off_cpu": float(np.median(np.maximum(wall[tail] - cpu[tail], 0.0))),
+            "collections": float(self.gc.sum()),
+            "gc_ms": float(self.gc_ns.sum() / 1e6),
+            "faults_per_call": float(self.faults.mean()),
+            "blocks_per_call": float(np.median(self.blocks)) - self._own_blocks,
+        }

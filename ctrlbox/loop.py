@@ -7,6 +7,7 @@ zero volts on every exit path: normal end, exception and Ctrl-C.
 
 from __future__ import annotations
 
+import gc
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -180,6 +181,13 @@ def run(
         batch_size=cfg.batch_size,
         paced=cfg.realtime or target.paced,
     )
+    # A real-time run freezes the objects that exist now (the models, the libraries: ~180,000
+    # with a learned policy and the hw target loaded) out of the garbage collector's reach: a
+    # full collection over them took 284 ms on the loaded 2-core VM, 70 periods; frozen, 1 µs.
+    # Objects the run makes are collected as usual. Unfrozen on every exit path.
+    freeze = result.paced
+    if freeze:
+        gc.freeze()
     try:
         for first in range(0, cfg.episodes, cfg.batch_size):
             batch = starts[first : first + cfg.batch_size]
@@ -194,6 +202,8 @@ def run(
                 break
     finally:
         target.stop()
+        if freeze:
+            gc.unfreeze()
         stats = getattr(target, "stats", None)
         if callable(stats):
             result.target_stats = stats()

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import time
 from array import array
 from dataclasses import dataclass, field
@@ -75,6 +76,14 @@ class HwOptions:
     handshake_timeout : seconds to wait for the device's configuration.
     rest_seconds : the encoders must be still this long for ``zero="rest"``.
     rest_timeout : give up zeroing after this many seconds.
+    priority : the real-time (SCHED_FIFO) priority of the host's control loop during an episode,
+        1-99; 0 (the default) leaves the normal scheduler. Taken where the system allows it
+        (root, CAP_SYS_NICE or an rtprio limit: ``ulimit -r``), else the loop runs at normal
+        priority; the summary's ``target_stats.priority`` says which. On the 2-core VM with
+        other jobs at nice 0, every step of the learned demo over the period had been preempted
+        (159 and 163 of 1500 over at normal priority, 1 and 9 at 10). Off by default: against
+        the Python emulator on the same cores, the real-time host delays the emulator's own
+        ticks (its 50 ms watchdog then tripped late in tests/hw's watchdog test).
     """
 
     tlog: str = "auto"
@@ -84,6 +93,7 @@ class HwOptions:
     handshake_timeout: float = bounded(3.0, 0.0, 600.0, low_open=True)
     rest_seconds: float = bounded(0.5, 0.0, 60.0, low_open=True)
     rest_timeout: float = bounded(10.0, 0.0, 3600.0, low_open=True)
+    priority: int = bounded(0, 0, 99)
 
 
 @dataclass
@@ -144,6 +154,8 @@ class HwTarget:
         self._last_heartbeat = 0.0
         self._last_behind = False  # the device's last state or heartbeat said it fell behind
         self._start_region: tuple[str, float] | None = None  # (task, most |α − π| rad)
+        self._normal_sched: tuple[int, Any] | None = None  # what stop() puts back
+        self.priority = 0  # the SCHED_FIFO priority of the last episode, 0: none
         self.stale_periods = self.options.stale_periods  # until the device's watchdog is known
         try:
             self.device_config = self._handshake()
@@ -361,6 +373,7 @@ class HwTarget:
         self._estimator = KalmanRateEstimator(
             self.dt, batch_size=1, angle_std=quantization_std(self.counts_per_rev)
         )
+        self._raise_priority()
         self._drop_unread()
         if self.options.zero == "rest":
             self._zero_at_rest()
@@ -439,13 +452,35 @@ class HwTarget:
         self.hw.commands += 1
 
     def stop(self) -> None:
-        """Zero volts, motor disabled. Never raises (it runs on every exit path)."""
+        """Zero volts, motor disabled, then the normal scheduler back. Never raises (it runs on
+        every exit path)."""
         # The link may already be gone; then there is nothing more to do here.
         with contextlib.suppress(Exception):
             self._send_command(0.0, enable=0)
             self._u = np.zeros(1)
             if self.link.tlog is not None:
                 self.link.tlog.flush()
+        with contextlib.suppress(Exception):
+            self._restore_priority()
+
+    def _raise_priority(self) -> None:
+        """This thread (the loop's) to SCHED_FIFO at ``priority`` where the system allows it."""
+        wanted = self.options.priority
+        if not wanted or self._normal_sched is not None or not hasattr(os, "sched_setscheduler"):
+            return
+        normal = (os.sched_getscheduler(0), os.sched_getparam(0))
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(wanted))
+        except OSError:  # not permitted: the normal scheduler it is
+            self.priority = 0
+            return
+        self._normal_sched, self.priority = normal, wanted
+
+    def _restore_priority(self) -> None:
+        if self._normal_sched is not None:
+            policy, param = self._normal_sched
+            self._normal_sched = None
+            os.sched_setscheduler(0, policy, param)
 
     def close(self) -> None:
         self.stop()
@@ -465,6 +500,7 @@ class HwTarget:
             "behind_states": self.hw.behind_states,
             "stale_periods": self.stale_periods,
             "commands": self.hw.commands,
+            "priority": self.priority,
             "faults": list(self.hw.faults),
             "rtt_us": percentiles([np.array(self.hw.rtt_us)]),
         }

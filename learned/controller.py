@@ -35,6 +35,7 @@ from __future__ import annotations
 import contextlib
 import time
 from dataclasses import dataclass
+from math import cos, sin
 from typing import Any, ClassVar
 
 import numpy as np
@@ -48,6 +49,7 @@ from ctrlbox.controllers.base import (
 )
 from ctrlbox.learned.controller_stream import StreamingStep
 from ctrlbox.tasks import get_task
+from ctrlbox.tasks.spec import observation as furuta_observation
 
 WARMUP_STEPS = 2  # untimed: a model's first calls pay for its lazy set-up
 TIMED_STEPS = 30  # then timed, for fit_period's p99 (a window DLSTM: ~2 ms each, here)
@@ -335,9 +337,10 @@ class LearnedController(StreamingStep, ControllerBase):
         torch = self._torch
         self._B, self._t = B, 0
         self._return_to_go = np.full(B, self.target_return / self.norm.return_scale, np.float32)
-        # Furuta tasks: the observation computed into preallocated buffers (as ctrlbox.tasks.spec
-        # computes it: float64 cos/sin, then float32), gym tasks through the task.
-        self._furuta_obs = self.task.observe is None and S == 6
+        # Furuta tasks: the observation computed straight into a preallocated buffer, as
+        # ctrlbox.tasks.spec.observation computes it (float64 cos/sin, then float32); other tasks
+        # through the task. A Furuta task names that function as its ``observe``.
+        self._furuta_obs = S == 6 and self.task.observe in (None, furuta_observation)
         self._obs64 = np.empty((B, S), np.float64)
         self._obs = np.empty((B, S), np.float32)
         if self.streaming:
@@ -387,7 +390,12 @@ class LearnedController(StreamingStep, ControllerBase):
 
     def _observation(self, x: np.ndarray) -> np.ndarray:
         """The normalized observation (B, S) float32, in a buffer reused every step."""
-        if self._furuta_obs:
+        if self._furuta_obs and self._B == 1:
+            # One episode: math's cos/sin on four floats (libm, as numpy's float64 cos/sin here)
+            # cost 2 µs against 9 µs for six numpy calls on one-element views.
+            th, al, th_dot, al_dot = x[0].tolist()
+            self._obs[0] = (cos(th), sin(th), cos(al), sin(al), th_dot, al_dot)
+        elif self._furuta_obs:
             o = self._obs64
             np.cos(x[:, 0], out=o[:, 0])
             np.sin(x[:, 0], out=o[:, 1])
@@ -430,9 +438,10 @@ class LearnedController(StreamingStep, ControllerBase):
         i = t % K
         both = slice(i, None, K)  # positions i and i + K
         self._ring_states[:, both] = obs[:, None]
-        self._ring_actions[:, both] = 0.0  # unknown yet: the model predicts it from the state
-        self._ring_rtg[:, both, 0] = self._return_to_go[:, None]
-        self._ring_timesteps[:, both] = min(t, self.max_ep_len - 1)
+        if self.kind != "bc":  # BC reads the states and the mask only
+            self._ring_actions[:, both] = 0.0  # unknown yet: the model predicts it from the state
+            self._ring_rtg[:, both, 0] = self._return_to_go[:, None]
+            self._ring_timesteps[:, both] = min(t, self.max_ep_len - 1)
         if t < K:  # afterwards every position is a real step
             self._ring_mask[:, both] = 1.0
         # Window i is [i + 1, i + 1 + K): it ends at position i + K, just written.
@@ -447,7 +456,8 @@ class LearnedController(StreamingStep, ControllerBase):
                 window = tuple(t.contiguous() for t in window)
             with self._inference():
                 action = self.model.act(*window).float().numpy()
-        self._ring_actions[:, both] = action[:, None]
+        if self.kind != "bc":
+            self._ring_actions[:, both] = action[:, None]
         return action
 
 

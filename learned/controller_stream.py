@@ -1,6 +1,7 @@
 """The streaming step of the learned controllers (``-o streaming=true``, DLSTM only): the LSTM
 state (h, c) carried from step to step, one (R̂, s, a) triple fed a step, in torch or in ONNX
-Runtime (a graph made of the loaded weights at reset). Mixed into
+Runtime (graphs made of the loaded weights at the first reset, run through IO bindings on the
+buffers made at each reset). Mixed into
 :class:`ctrlbox.learned.controller.LearnedController`, whose attributes it reads (``model``,
 ``config``, ``options``, ``_return_to_go``, ``_t``, ``_inference``).
 """
@@ -39,30 +40,35 @@ class StreamingStep:
         )
         self._prev_action = None  # a_{t-1}, fed at step t; None: the episode's first step
         self._hc = None  # zero state
-        if self.options.runtime == "onnx" and (
-            self._stream_onnx is None or self._stream_onnx.batch != B
-        ):
-            from ctrlbox.learned.export import ExportError
-            from ctrlbox.learned.export_streaming import StreamingOnnx
+        self._stream_bound = None
+        if self.options.runtime == "onnx":
+            if self._stream_onnx is None or self._stream_onnx.batch != B:
+                from ctrlbox.learned.export import ExportError
+                from ctrlbox.learned.export_streaming import StreamingOnnx
 
-            try:
-                self._stream_onnx = StreamingOnnx(self.model, B)
-            except ExportError as exc:
-                raise ControllerError(str(exc)) from exc
+                try:
+                    self._stream_onnx = StreamingOnnx(self.model, B)
+                except ExportError as exc:
+                    raise ControllerError(str(exc)) from exc
+            # Bound to this reset's buffers: a step writes its inputs there and runs.
+            self._stream_bound = self._stream_onnx.bind(
+                self._stream_rtg,
+                self._stream_state,
+                self._stream_t,
+                zero_action_inputs=self.options.zero_action_inputs,
+            )
 
     def _stream(self, obs: np.ndarray) -> np.ndarray:
-        torch = self._torch
         self._stream_state[...] = obs
         self._stream_rtg[:, 0] = self._return_to_go
         self._stream_t[:] = self._t
-        if self._stream_onnx is not None and self._prev_action is not None:
-            h, c = self._hc  # numpy here, as the previous action
-            action, h, c = self._stream_onnx.run(
-                self._stream_rtg, self._stream_state, self._stream_t, self._prev_action, h, c
-            )
-            self._hc = (h, c)
-            self._prev_action = np.zeros_like(action) if self.options.zero_action_inputs else action
+        bound = self._stream_bound
+        if bound is not None:  # ONNX Runtime, the episode's first step included
+            action = bound.step()
+            self._hc = bound.state()  # numpy views of the carried state
+            self._prev_action = action
             return action
+        torch = self._torch
         with self._inference():
             rtg, state, t = self._stream_tensors
             action, self._hc = self.model.stream_step(rtg, state, t, self._prev_action, self._hc)
@@ -70,7 +76,4 @@ class StreamingStep:
             if self.options.zero_action_inputs:
                 prev = torch.zeros_like(action)
             self._prev_action = prev
-        if self._stream_onnx is not None:  # the first step ran in torch: ONNX Runtime goes on
-            self._hc = tuple(v.numpy() for v in self._hc)
-            self._prev_action = self._prev_action.numpy()
         return action.float().numpy()

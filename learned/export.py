@@ -235,6 +235,22 @@ def _max_difference(wrapper: Any, policy: OnnxPolicy, config: Any, n_checks: int
     return worst
 
 
+def session_options(threads: int = 1) -> Any:
+    """ONNX Runtime's session options for a control step: ``threads`` intra-op threads (1: no
+    thread pool), one inter-op thread, sequential execution, no spinning (a pool's threads that
+    spin between calls take the core from the rest of the loop), all graph optimizations."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    options.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    return options
+
+
 class OnnxPolicy:
     """A policy exported by :func:`export_onnx`, run by ONNX Runtime on one CPU thread.
 
@@ -269,13 +285,9 @@ class OnnxPolicy:
             raise ValueError(f"ONNX model {exc}") from None
         if not found:
             raise ValueError(f"no ONNX model at {path}")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads
-        options.inter_op_num_threads = 1
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         try:
             self.session = ort.InferenceSession(
-                str(path), options, providers=["CPUExecutionProvider"]
+                str(path), session_options(threads), providers=["CPUExecutionProvider"]
             )
         except Exception as exc:  # onnxruntime raises its own classes (InvalidProtobuf, ...)
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__

@@ -5,6 +5,16 @@
 set -euo pipefail
 BIN=${BIN:-.venv/bin}
 LINK=${LINK:-.demo-rig}
+# The DLSTM runs through ONNX Runtime (its window step in half torch's time), exported once to
+# the user's cache, where -o runtime=onnx finds it (about 30 s of CPU, the first time only); the
+# loop runs at real-time priority where the system allows it (priority=10): on a busy machine
+# the steps over the 4 ms period were steps preempted by other processes.
+POLICY=swingup-dlstm
+ONNX=$("$BIN/python" -c "from ctrlbox.learned.pretrained import onnx_cache_path, resolve
+from ctrlbox.learned.checkpoint import checkpoint_info
+print(onnx_cache_path('$POLICY', checkpoint_info(resolve('pretrained:$POLICY'))['weights_sha256']))")
+[[ -e $ONNX ]] || "$BIN/ctrlbox" export --checkpoint "pretrained:$POLICY" --onnx "$ONNX"
+
 "$BIN/ctrlbox" emulate --link "$LINK" --initial hanging > /dev/null &
 emulator=$!
 trap 'kill "$emulator" 2>/dev/null || true; wait "$emulator" 2>/dev/null || true' EXIT
@@ -12,8 +22,9 @@ for _ in $(seq 100); do [[ -e $LINK ]] && break; sleep 0.1; done
 [[ -e $LINK ]] || { echo "error: the emulator did not start (no $LINK)" >&2; exit 1; }
 
 echo "== learned: the shipped DLSTM swings the emulated rig up, LQR holds it (--target hw) =="
-"$BIN/ctrlbox" run --controller dlstm --checkpoint pretrained:swingup-dlstm --handover lqr \
-  --task swingup --target hw --port "$LINK" --target-option tlog=none --record demo.rrd
+"$BIN/ctrlbox" run --controller dlstm --checkpoint "pretrained:$POLICY" -o runtime=onnx \
+  --handover lqr --task swingup --target hw --port "$LINK" --target-option tlog=none \
+  --target-option priority=10 --record demo.rrd
 kill "$emulator" 2>/dev/null || true
 wait "$emulator" 2>/dev/null || true
 trap - EXIT
