@@ -18,6 +18,7 @@ import numpy as np
 from bench_controllers import bench_controllers
 from bench_env import bench_env
 from bench_learned import bench_learned
+from bench_mpc import bench_mpc
 from bench_rollout import bench_rollout
 from bench_training import bench_training
 from timing import Row, format_table
@@ -36,6 +37,7 @@ PARTS = {
     "rollout": bench_rollout,
     "controllers": bench_controllers,
     "learned": learned,
+    "mpc": bench_mpc,
 }
 
 
@@ -73,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
         "rollout": dict(batch_sizes=(1, 100), repeats=3),
         "controllers": dict(calls=1000),
         "learned": dict(calls=100, quick=True),
+        "mpc": dict(horizons=(25,), rti_steps=100, ipopt_steps=10, codegen_horizons=()),
     }
     for part in PARTS:
         if part in only:

@@ -61,7 +61,7 @@ def test_run_prints_a_summary_table():
     [
         (
             ["-c", "lqx"],
-            "valid controllers: bc, dlstm, dt, energy, invpend-lqr, lqr, pd, pendulum-energy",
+            "valid controllers: bc, dlstm, dt, energy, invpend-lqr, lqr, mpc, pd, pendulum-energy",
         ),
         (["-c", "lqr", "--handover", "xyz"], "valid controllers"),
         (["-c", "lqr", "--target", "moon"], "valid targets: "),
