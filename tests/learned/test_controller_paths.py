@@ -12,34 +12,11 @@ import dataclasses
 
 import numpy as np
 import pytest
-import torch
+from policytools import controller_on as _controller
+from policytools import save_small as _save
 
-from ctrlbox import FurutaModel
-from ctrlbox.controllers.base import ControlContext
-from ctrlbox.learned.checkpoint import save_checkpoint
-from ctrlbox.learned.models import make_model
-from ctrlbox.registry import make_controller
 from ctrlbox.tasks import get_task
 from ctrlbox.tasks.task import Task
-
-MEAN = [0.1, -0.2, -0.9, 0.05, 0.3, -0.4]
-STD = [0.5, 0.7, 0.2, 0.6, 2.0, 3.0]
-
-
-def _save(folder, kind, **config):
-    torch.manual_seed(0)
-    model, cfg = make_model(kind, hidden=32, n_layer=2, **config)
-    with torch.no_grad():  # larger weights than the init, so that history visibly matters
-        for p in model.parameters():
-            p.mul_(2.0)
-    meta = {"task": "stabilize", "state_mean": MEAN, "state_std": STD, "target_return": 5.9}
-    save_checkpoint(folder, model.eval(), cfg, meta)
-    return folder
-
-
-def _controller(folder, kind, **options):
-    ctx = ControlContext(FurutaModel(), 0.004, task="stabilize")
-    return make_controller(kind, ctx, checkpoint=str(folder), **options)
 
 
 @pytest.mark.parametrize("batch", [1, 3])
