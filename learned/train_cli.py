@@ -74,6 +74,21 @@ RULES: dict[str, tuple] = {
 }
 
 
+def _training_bar(steps: int, steps_per_epoch: int) -> Any:
+    """The training progress bar of ``train`` (one cell or a pack): steps, loss, epoch, ETA."""
+    from ctrlbox.cli_output import progress_bar
+
+    return progress_bar(
+        "training",
+        steps,
+        fields={"loss": ".4f"},
+        transient=False,
+        every_s=PROGRESS_EVERY_S,
+        rate="steps",
+        part=("epoch", steps_per_epoch),
+    )
+
+
 @cache
 def _field_comments() -> dict[str, str]:
     """The trailing comment of each TrainConfig field (possibly on a continuation line)."""
@@ -222,7 +237,6 @@ def _resume_hint(out: Path) -> str:
 
 
 def _train(**values: Any) -> None:
-    from ctrlbox.cli_output import progress_bar
     from ctrlbox.learned.checkpoint import CheckpointError
     from ctrlbox.learned.datasets import DatasetError, dataset_info
     from ctrlbox.learned.models import MODELS
@@ -282,15 +296,7 @@ def _train(**values: Any) -> None:
         highlight=False,
     )
     try:
-        with progress_bar(
-            "training",
-            budget,
-            fields={"loss": ".4f"},
-            transient=False,
-            every_s=PROGRESS_EVERY_S,
-            rate="steps",
-            part=("epoch", cfg.steps_per_epoch),
-        ) as bar:
+        with _training_bar(budget, cfg.steps_per_epoch) as bar:
             curve = run_training(
                 cfg,
                 resume=resume,
@@ -310,7 +316,6 @@ def _train(**values: Any) -> None:
 
 def _train_seeds(cfg: Any, seeds: list[int], resume: bool, task: str, device: str) -> None:
     """``--seeds``: one cell a seed, OUT/sSEED, trained as one pack (ctrlbox.learned.pack)."""
-    from ctrlbox.cli_output import progress_bar
     from ctrlbox.learned.checkpoint import CheckpointError
     from ctrlbox.learned.pack import PackError, train_pack
 
@@ -346,15 +351,7 @@ def _train_seeds(cfg: Any, seeds: list[int], resume: bool, task: str, device: st
     )
     again = shlex.join(["ctrlbox", *[a for a in sys.argv[1:] if a != "--resume"], "--resume"])
     try:
-        with progress_bar(
-            "training",
-            budget,
-            fields={"loss": ".4f"},
-            transient=False,
-            every_s=PROGRESS_EVERY_S,
-            rate="steps",
-            part=("epoch", cfg.steps_per_epoch),
-        ) as bar:
+        with _training_bar(budget, cfg.steps_per_epoch) as bar:
             curves = train_pack(
                 cfgs,
                 resume=resume,
