@@ -112,7 +112,7 @@ def shows_a_recording(image: np.ndarray | None) -> bool:
 
 # The web viewer's HTTP port is 9090 only while that is free (a second `replay --web`, or a viewer
 # left by something else, once made this test fail: ctrlbox.recording.reader.web_viewer_port).
-# Slow (make test-slow), not in the default suite: alone it passed 10 of 10 runs after the port
+# Slow (make test-slow), not in the default suite: alone it passed 4 of 4 runs after the port
 # and exec-wrapper fixes, but inside the whole suite (fresh clone, .ci/run) `replay --web` printed
 # nothing for 120 s and did not end on SIGINT, twice; not understood yet (something an earlier
 # test leaves behind?), and CI must not fail on it.
