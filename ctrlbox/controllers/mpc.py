@@ -37,7 +37,7 @@ from ctrlbox.controllers.base import (
     bounded,
 )
 from ctrlbox.controllers.lqr import LQRController, lqr_gain
-from ctrlbox.model.furuta import furuta_xdot
+from ctrlbox.model.furuta import Buffered, furuta_xdot
 
 # The QP solvers the real-time iteration can use (``casadi.has_conic`` decides what is there).
 # hpipm exploits the stage structure of the problem (a Riccati recursion); the others see a
@@ -93,24 +93,6 @@ class MPCOptions:
     warmup_iter: int = bounded(10, 0, 1000)
     codegen: bool = False
     capture: float = bounded(30.0, 0.0, 180.0)
-
-
-class _Call:
-    """A CasADi function called through preallocated numpy buffers of its nonzeros."""
-
-    def __init__(self, fn: ca.Function) -> None:
-        self.fn = fn
-        self.args = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
-        self.res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
-        # The buffer and its trigger live together: dropping the buffer crashes CasADi.
-        self._buf, self._trigger = fn.buffer()
-        for i, a in enumerate(self.args):
-            self._buf.set_arg(i, memoryview(a))
-        for i, r in enumerate(self.res):
-            self._buf.set_res(i, memoryview(r))
-
-    def __call__(self) -> None:
-        self._trigger()
 
 
 class MPCController(ControllerBase):
@@ -195,7 +177,7 @@ class MPCController(ControllerBase):
             k4 = f(xn + h * k3, u)
             xn = xn + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         F = ca.Function("F", [x, u], [xn])
-        self.first = _Call(F)
+        self.first = Buffered(F)
         q = np.sqrt(np.asarray(o.Q, float))
         r_stage = ca.vertcat(
             q[0] * x[0], q[1] * 2 * ca.cos(x[1] / 2), q[2] * x[2], q[3] * x[3], math.sqrt(o.R) * u
@@ -242,7 +224,7 @@ class MPCController(ControllerBase):
                 prep = compile_function(prep)
             except RuntimeError as exc:
                 raise ControllerError(f"mpc codegen: {exc}") from None
-        self.prep = _Call(prep)
+        self.prep = Buffered(prep)
         qp_opts: dict[str, Any] = {"error_on_fail": False}
         if o.qp == "hpipm":
             qp_opts.update(
@@ -274,7 +256,7 @@ class MPCController(ControllerBase):
                 ca.fmax(lbx - dw, 0), ca.fmax(dw - ubx, 0),
             )
         )  # fmt: skip
-        self.check = _Call(ca.Function("mpc_check", [dw, Asym, lba, uba, lbx, ubx], [viol]))
+        self.check = Buffered(ca.Function("mpc_check", [dw, Asym, lba, uba, lbx, ubx], [viol]))
         # The QP is called with arguments, not through a buffer: a buffered HPIPM call returned
         # its first solution again on later calls here (CasADi 3.8.2).
         self._qp_sp = (self.qp.sparsity_in("h"), self.qp.sparsity_in("a"))

@@ -55,8 +55,9 @@ def furuta_energy(params: FurutaParams, x: ca.SX) -> ca.SX:
     return kinetic + c4 * (1 - ca.cos(alpha))
 
 
-class _Buffered:
-    """A CasADi function called through preallocated numpy buffers (no argument conversion).
+class Buffered:
+    """A CasADi function called through preallocated numpy buffers of its inputs' and outputs'
+    nonzeros (no argument conversion; for the model's dense functions, every entry, column-major).
 
     The buffer object and its trigger are kept together: dropping the buffer while keeping the
     trigger crashes CasADi.
@@ -64,8 +65,8 @@ class _Buffered:
 
     def __init__(self, fn: ca.Function) -> None:
         self.fn = fn
-        self.args = [np.zeros(fn.size_in(i)[::-1]).reshape(-1) for i in range(fn.n_in())]
-        self.res = [np.zeros(fn.size_out(i)[::-1]).reshape(-1) for i in range(fn.n_out())]
+        self.args = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self.res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
         self._buf, self._trigger = fn.buffer()
         for i, a in enumerate(self.args):
             self._buf.set_arg(i, memoryview(a))
@@ -156,9 +157,9 @@ class FurutaModel:
             # The same expressions as native code; the symbolic functions stay for analysis.
             self.f_step = compile_function(self.f_step)
             self.f_xdot = compile_function(self.f_xdot)
-        self._fast_step = _Buffered(self.f_step)
-        self._fast_xdot = _Buffered(self.f_xdot)
-        self._batched: dict[int, _Buffered] = {}
+        self._fast_step = Buffered(self.f_step)
+        self._fast_xdot = Buffered(self.f_xdot)
+        self._batched: dict[int, Buffered] = {}
 
     # ------------------------------------------------------------------ single state
     def xdot(self, x: np.ndarray, u: float | np.ndarray) -> np.ndarray:
@@ -192,7 +193,7 @@ class FurutaModel:
         n = x.shape[0]
         fb = self._batched.get(n)
         if fb is None:
-            fb = self._batched[n] = _Buffered(self.f_step.map(n))
+            fb = self._batched[n] = Buffered(self.f_step.map(n))
         # CasADi stores column-major: the (4, B) input is the row-major (B, 4) array flattened.
         fb.args[0][:] = x.reshape(-1)
         fb.args[1][:] = u
