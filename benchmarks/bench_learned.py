@@ -352,7 +352,7 @@ def bench_learned(calls: int = CALLS, train_steps: int = TRAIN_STEPS) -> list[Ro
     import torch
 
     from ctrlbox.learned.models import make_model
-    from ctrlbox.learned.sampling import Trajectory, WindowSampler, fit_normalization
+    from ctrlbox.learned.sampling import WindowSampler
     from ctrlbox.learned.train import PAPER_BATCH, keep_freed_memory, train_step
 
     threads = torch.get_num_threads()
@@ -360,17 +360,9 @@ def bench_learned(calls: int = CALLS, train_steps: int = TRAIN_STEPS) -> list[Ro
     rows: list[Row] = []
     rows += bench_latency(calls)
     if train_steps > 0:  # training speed
-        # Training speed on a synthetic dataset (the cost does not depend on the data).
-        rng = np.random.default_rng(0)
-        trajectories = [
-            Trajectory(
-                rng.normal(size=(1500, 6)).astype(np.float32),
-                rng.uniform(-5, 5, (1500, 1)).astype(np.float32),
-                np.full(1500, 0.004, np.float32),
-            )
-            for _ in range(4)
-        ]
-        norm = fit_normalization(trajectories)
+        from bench_training import synthetic_dataset
+
+        trajectories, norm = synthetic_dataset()  # the cost does not depend on the data
         keep_freed_memory()  # as `ctrlbox train` does on the CPU
         for kind in ("bc", "dlstm", "dt"):
             torch.manual_seed(0)

@@ -28,7 +28,9 @@ MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
 LSTM_OPS = ("aten::mkldnn_rnn_layer", "aten::mkldnn_rnn_layer_backward")
 
 
-def _data():
+def synthetic_dataset():
+    """Four random 1500-step trajectories and their normalization: the cost of a training step
+    does not depend on the data (bench_learned.py's training rows use them too)."""
     from ctrlbox.learned.sampling import Trajectory, fit_normalization
 
     rng = np.random.default_rng(0)
@@ -137,7 +139,7 @@ def bench_training(repeats: int = REPEATS, sizes: tuple[int, ...] = SIZES) -> li
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     keep_freed_memory()  # as `ctrlbox train` does on the CPU
-    trajectories, norm = _data()
+    trajectories, norm = synthetic_dataset()
     precision = "bf16" if bf16_supported("cpu") else "fp32"
     rows: list[Row] = []
     lines = []
