@@ -440,6 +440,19 @@ def _registered_commands() -> set[str]:
     return names | {g.name for g in app.registered_groups if g.name}
 
 
+def _traceback_on_sigusr1() -> None:
+    """``kill -USR1 PID`` prints where every thread of a hung command is, on stderr.
+
+    faulthandler writes from the signal handler itself, so this works while the main thread is
+    blocked inside a C or Rust call (a Rerun reader, a solver) that never returns to Python.
+    """
+    import faulthandler
+    import signal
+
+    if hasattr(signal, "SIGUSR1"):  # not on Windows
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
+
+
 def main() -> None:
     """Entry point of the ``ctrlbox`` console script.
 
@@ -452,6 +465,7 @@ def main() -> None:
     except ImportError:  # pragma: no cover - an older typer on click itself
         from click import exceptions as click
 
+    _traceback_on_sigusr1()
     add_plugin_commands(sys.argv[1:])
     try:
         status = app(standalone_mode=False)

@@ -293,6 +293,7 @@ def _run_batch(
                 active &= ~done
             if not active.any():
                 break
+        target.stop()  # the episode's end: zero volts now, not when the next one starts
     except KeyboardInterrupt:
         target.stop()
         stop = "interrupted"

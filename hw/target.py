@@ -5,12 +5,17 @@ zeroing: with ``zero="rest"`` (the default) the host waits until both encoders a
 that pose as the origin, so the arm must be centred by hand and the pendulum hanging; with
 ``zero="device"`` the device's counts since power-up are used as they are (power up in that pose).
 Then :meth:`HwTarget.read` blocks until the next FURUTA_STATE, so the device's samples pace the
-loop; rates come from the core's Kalman filter, which bridges dropped samples.
+loop; rates come from the core's Kalman filter, which bridges dropped samples. After a command,
+:meth:`HwTarget.state` waits for the device's next sample (the state the command led to, what the
+loop records after its step) and keeps it for the next :meth:`HwTarget.read`, which then returns
+at once: so a run's recorded states are the device's samples in order, as its ``.tlog`` has them
+(measured angles, the filter's rates), and its estimates are the filter's output.
 
 Safety: the command passes the soft arm limit and the voltage clamp; the run stops (TargetError)
-when no state arrives for ``stale_periods`` periods, when |θ| exceeds ``arm_limit`` or the state
-leaves the task's box, or when the device reports a fault; :meth:`stop` sends zero volts with the
-motor disabled and is called on every exit path. A task that starts near upright (``stabilize``)
+when no state arrives for ``stale_periods`` periods, when |θ| exceeds ``arm_limit``, or when the
+device reports a fault; a state outside the task's box ends the episode in the loop (terminated),
+which commands zero volts at once; :meth:`stop` sends zero volts with the motor disabled and is
+called on every exit path. A task that starts near upright (``stabilize``)
 is refused at the episode's start, before any command, when the pendulum is outside its start
 region (:meth:`HwTarget.require_start`; ``ctrlbox run`` asks for it unless something swings up
 first).
@@ -40,7 +45,7 @@ from ctrlbox.hw.link import DEVICE_SYSTEM_ID, PROTOCOL_VERSION, Link, heartbeat
 from ctrlbox.model import FurutaModel
 from ctrlbox.results import percentiles
 from ctrlbox.targets.base import TargetConfig, TargetError
-from ctrlbox.tasks.spec import from_upright, out_of_bounds, soft_arm_limit
+from ctrlbox.tasks.spec import from_upright, soft_arm_limit
 
 # The stale-state limit, in control periods: 50 = 200 ms at 250 Hz. Measured on the 2-core
 # development VM with two trainings at nice 19 (and other test runs) loading both cores, load
@@ -146,10 +151,12 @@ class HwTarget:
         self._command_seq = 0
         self._sent_at: dict[int, int] = {}
         self._offsets = np.zeros(2)
-        self._x = np.zeros((1, 4))
+        self._x = np.zeros((1, 4))  # the filter's estimate: what the controller acts on
+        self._sample = np.zeros((1, 4))  # the last sample's angles, the filter's rates: recorded
         self._u = np.zeros(1)
         self._last_seq: int | None = None
-        self._pending: Any = None
+        self._pending = False  # a state taken (reset, or state() after a command) not read yet
+        self._commanded = False  # a command went out since the last state was taken
         self._queue: list[Any] = []
         self._last_heartbeat = 0.0
         self._last_behind = False  # the device's last state or heartbeat said it fell behind
@@ -382,17 +389,24 @@ class HwTarget:
         if msg is None:
             raise self._stale_stop(f"no state from {self.port} at the episode's start")
         self._x = self._estimator.reset(self._angles(msg)[None, :])
+        self._sample = self._recorded(msg)
         self._check_start()
         self._last_seq = msg.seq
-        self._pending = msg
+        self._pending, self._commanded = True, False
         self._u = np.zeros(1)
-        return self._x.copy()
+        return self._sample.copy()
 
     def read(self) -> np.ndarray:
-        """Block until the next state (the first call returns the reset sample)."""
-        if self._pending is not None:
-            msg, self._pending = self._pending, None
-            return self._x
+        """The filter's estimate of the next state: the one taken already (the reset sample, or
+        the one :meth:`state` waited for after a command) at once, else the next the device sends
+        (blocking)."""
+        if not self._pending:
+            self._take_next()
+        self._pending = False
+        return self._x
+
+    def _take_next(self) -> None:
+        """Wait for the device's next state and filter it (and any that queued behind it)."""
         msg = self._next_state(self.stale_s)
         if msg is None:
             raise self._stale_stop(
@@ -402,8 +416,16 @@ class HwTarget:
         self._absorb(msg)
         while self._queue:  # the host fell behind: filter every sample, act on the newest
             self.hw.late_states += 1
-            self._absorb(self._queue.pop(0))
-        return self._x
+            msg = self._queue.pop(0)
+            self._absorb(msg)
+        self._sample = self._recorded(msg)
+
+    def _recorded(self, msg: Any) -> np.ndarray:
+        """The state a run records for sample ``msg``: its measured angles and the filter's rates
+        (as :func:`ctrlbox.hw.tlog.tlog_to_episode` rebuilds it from the log)."""
+        sample = self._x.copy()
+        sample[0, :2] = self._angles(msg)
+        return sample
 
     def _absorb(self, msg: Any) -> None:
         self.hw.states += 1
@@ -423,11 +445,14 @@ class HwTarget:
                 f"arm at {theta:+.2f} rad is beyond the limit "
                 f"±{self.options.arm_limit:g} rad: stopped"
             )
-        if out_of_bounds(self._x)[0]:
-            raise TargetError(f"state {np.round(self._x[0], 2).tolist()} left the limits: stopped")
 
     def state(self) -> np.ndarray:
-        return self._x
+        """The device's last sample (measured angles, filtered rates); after a command, the next
+        one, waited for (blocking) and kept for the next :meth:`read`."""
+        if self._commanded:
+            self._take_next()
+            self._pending, self._commanded = True, False
+        return self._sample
 
     def write(self, u: np.ndarray) -> np.ndarray:
         u_motor = soft_arm_limit(self._x, u, self.voltage_limit)
@@ -439,6 +464,7 @@ class HwTarget:
         except ConnectionError as exc:  # the device went away under a write: a clean stop
             raise TargetError(f"{exc} ({self.port})") from exc
         self._u = u_motor
+        self._commanded = True
         return u_motor
 
     def _send_command(self, voltage: float, enable: int) -> None:

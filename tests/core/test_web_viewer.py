@@ -43,7 +43,26 @@ def _url(proc: subprocess.Popen, timeout: float = 120) -> str:
     waited = time.monotonic() - started
     raise AssertionError(
         f"no web viewer URL after {waited:.1f} s, replay's status {proc.poll()}: {seen}"
+        + _where(proc)
     )
+
+
+def _where(proc: subprocess.Popen) -> str:
+    """What a silent replay is doing: its process group (ps) and its threads' stacks (SIGUSR1,
+    ctrlbox.cli._traceback_on_sigusr1), for the failure message."""
+    if proc.poll() is not None:
+        return ""
+    group = subprocess.run(
+        ["ps", "-o", "pid,ppid,stat,wchan:24,etime,args", "-g", str(proc.pid)],
+        capture_output=True, text=True,
+    ).stdout  # fmt: skip
+    os.kill(proc.pid, signal.SIGUSR1)
+    stacks = ""
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        if select.select([proc.stderr], [], [], 0.5)[0]:
+            stacks += os.read(proc.stderr.fileno(), 65536).decode(errors="replace")
+    return f"\nprocess group:\n{group}\nstacks of replay (SIGUSR1):\n{stacks}"
 
 
 class Chromium:
@@ -112,11 +131,6 @@ def shows_a_recording(image: np.ndarray | None) -> bool:
 
 # The web viewer's HTTP port is 9090 only while that is free (a second `replay --web`, or a viewer
 # left by something else, once made this test fail: ctrlbox.recording.reader.web_viewer_port).
-# Slow (make test-slow), not in the default suite: alone it passed 4 of 4 runs after the port
-# and exec-wrapper fixes, but inside the whole suite (fresh clone, .ci/run) `replay --web` printed
-# nothing for 120 s and did not end on SIGINT, twice; not understood yet (something an earlier
-# test leaves behind?), and CI must not fail on it.
-@pytest.mark.slow
 def test_the_web_viewer_shows_the_recording_in_chromium(tmp_path):
     started, why = viewer_deps.chromium()
     if not started:

@@ -110,3 +110,18 @@ def test_no_child_runs_python_between_fork_and_exec():
     assert len(sources) > 50
     users = [str(p.relative_to(repo)) for p in sources if "preexec_fn=" in p.read_text("utf-8")]
     assert users == []
+
+
+def test_sigusr1_prints_where_every_thread_of_a_command_is_and_it_goes_on(tmp_path):
+    """`kill -USR1` to a hung command shows its threads' stacks on stderr and does not end it
+    (how a test diagnoses a command that prints nothing; ctrlbox.cli._traceback_on_sigusr1)."""
+    rig = Rig(tmp_path)  # `ctrlbox emulate`: serves until it is signalled
+    try:
+        os.kill(rig.proc.pid, signal.SIGUSR1)
+        time.sleep(1.0)
+        assert rig.proc.poll() is None, "SIGUSR1 ended the command"
+        err = rig.finish()  # SIGTERM: a clean exit still
+    finally:
+        rig.stop()
+    assert "most recent call first" in err, err  # faulthandler's stack of the main thread
+    assert 'File "' in err and "emulat" in err, err  # a frame of the emulator's own code

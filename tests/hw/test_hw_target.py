@@ -247,6 +247,51 @@ def test_leaving_the_arm_limit_stops_the_run(emulator):
     assert received[-1][3] == 0.0 and received[-1][4] == 0
 
 
+@REALTIME
+@pytest.mark.emulator_args("--initial", "hanging", "--alpha-offset", "0.3")
+def test_the_recorded_states_are_the_device_samples_in_order(emulator, tmp_path):
+    """The energy swing-up of a pendulum already swinging (0.3 rad): the recorded ``/state`` row
+    by row is the device's samples as the ``.tlog`` holds them, each step's row the sample its
+    command led to. It used to record the state before the command (the hw target's state changed
+    only on a read), so the first two rows were one and every row trailed the log by a sample."""
+    import math
+
+    import numpy as np
+
+    from ctrlbox.hw.tlog import read_tlog
+    from ctrlbox.recording import read_scalars
+
+    tlog, rrd = tmp_path / "run.tlog", tmp_path / "run.rrd"
+    p, s = run_cli(
+        "-c", "energy", "--task", "swingup", "--duration", "1", "--target", "hw",
+        "--port", str(emulator.link_path), "--target-option", "zero=device",
+        "--target-option", f"tlog={tlog}", "--record", str(rrd), *EMULATOR_STALE,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    names = ("theta", "alpha", "theta_dot", "alpha_dot")
+    recorded = np.column_stack([read_scalars(rrd, f"/state/{n}")[1] for n in names])
+    assert len(recorded) == s["steps"][0]  # the state before each step
+    data = read_tlog(tlog)
+    logged = np.column_stack([data.theta_counts, data.alpha_counts]) * (2 * math.pi / 2048)
+    # The episode's first state is the last sample before the first command (zero=device: the
+    # log's angles are the run's); each later row is a later sample, in order, and the next one
+    # unless the host fell behind and skipped samples (late_states).
+    first = int(np.searchsorted(data.state_record, data.command_record[0])) - 1
+    rows, k = [], first
+    for angles in recorded[:, :2]:
+        while k < len(logged) and not np.allclose(logged[k], angles, atol=1e-9):
+            k += 1
+        assert k < len(logged), f"row {len(rows)} {angles} is no later sample of the log"
+        rows.append(k)
+        k += 1
+    assert rows[0] == first
+    if not np.allclose(logged[first], logged[first + 1]):  # the device's first two samples differ
+        assert not np.array_equal(recorded[0], recorded[1])  # and so do the run's first two rows
+    stats = s["target_stats"]
+    if not stats["late_states"] and not stats["missed_states"]:
+        assert rows == list(range(first, first + len(recorded)))
+
+
 def test_no_device_on_the_port_is_a_clear_error(tmp_path):
     p, _ = run_cli("-c", "lqr", "--target", "hw", "--port", str(tmp_path / "nothing"))
     assert p.returncode == 1
@@ -314,3 +359,43 @@ def test_a_device_of_another_protocol_version_is_refused_in_one_line(emulator, m
     message = str(refused.value)
     assert "version 1" in message and "version 2" in message and "\n" not in message
     assert "firmware" in message
+
+
+@pytest.mark.emulator_args("--initial", "upright")
+def test_the_termination_box_is_checked_once_a_step(emulator, monkeypatch):
+    """The task's box is the loop's termination test; the hw target checked it again on every
+    state it filtered (and stopped the whole run where the loop would end the episode)."""
+    import numpy as np
+
+    import ctrlbox.hw.target as hw_target
+    import ctrlbox.loop as loop
+    from ctrlbox.model import FurutaModel
+    from ctrlbox.tasks.spec import get_task, out_of_bounds
+    from ctrlbox.targets.base import TargetConfig
+
+    calls = []
+
+    def counted(x):
+        calls.append(1)
+        return out_of_bounds(x)
+
+    for module in (loop, hw_target):  # wherever the check is imported
+        monkeypatch.setattr(module, "out_of_bounds", counted, raising=False)
+
+    class Zero:
+        def reset(self, n):
+            pass
+
+        def __call__(self, x, r):
+            return np.zeros(len(x))
+
+    options = {"zero": "device", "tlog": "none"}
+    target = hw_target.HwTarget(
+        FurutaModel(), 1 / 250, TargetConfig(port=str(emulator.link_path), options=options)
+    )
+    try:
+        result = loop.run(target, Zero(), get_task("stabilize"), loop.LoopConfig(horizon=50))
+    finally:
+        target.close()
+    assert result.stop_reason is None and len(result.episodes[0].rewards) == 50
+    assert len(calls) == 50
