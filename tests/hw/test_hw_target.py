@@ -370,8 +370,8 @@ def test_the_termination_box_is_checked_once_a_step(emulator, monkeypatch):
     import ctrlbox.hw.target as hw_target
     import ctrlbox.loop as loop
     from ctrlbox.model import FurutaModel
-    from ctrlbox.tasks.spec import get_task, out_of_bounds
     from ctrlbox.targets.base import TargetConfig
+    from ctrlbox.tasks.spec import get_task, out_of_bounds
 
     calls = []
 
