@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from ctrlbox.recording.writer import LOOPBACK, WEB_VIEWER_PORT, viewer_executable
+from ctrlbox.recording.writer import LOOPBACK, WEB_VIEWER_PORT, viewer_env, viewer_executable
 
 
 def _rrd_version(path: Path) -> tuple[int, int] | None:
@@ -259,7 +259,7 @@ def render_screenshot(
             stdout=subprocess.DEVNULL,
             stderr=log,
             stdin=subprocess.DEVNULL,
-            env={**os.environ, "NO_COLOR": "1"},
+            env={**viewer_env(), "NO_COLOR": "1"},
         )
 
         def failed(exc: Exception | None = None) -> ReplayError:
@@ -381,7 +381,7 @@ def replay(
     elif not has_display():
         raise ReplayError(NO_DISPLAY)
     # Its own process group, so whatever the viewer starts goes with it.
-    viewer = subprocess.Popen(dying_with_parent(command), process_group=0)
+    viewer = subprocess.Popen(dying_with_parent(command), process_group=0, env=viewer_env())
     try:
         code = viewer.wait()
     except KeyboardInterrupt:  # the viewer got the terminal's Ctrl-C too

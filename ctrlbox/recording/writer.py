@@ -105,8 +105,9 @@ class Recorder:
         recording_name: str | None = None,
     ) -> None:
         # A write failure (a full disk) makes Rerun's stream log an ERROR line of its own before
-        # close() reports it as one RecordingError line; keep its other warnings.
-        os.environ.setdefault("RUST_LOG", "warn,re_sdk::recording_stream=off")
+        # close() reports it as one RecordingError line; keep its other warnings. (It stays in
+        # this process's environment: viewers started later take it out, see viewer_env.)
+        os.environ.setdefault("RUST_LOG", QUIET_STREAM_LOG)
         import rerun as rr
 
         if path is None and not spawn:
@@ -358,6 +359,21 @@ class Recorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+# Rust's log filter that a Recorder puts into its process's environment (unless RUST_LOG is set).
+QUIET_STREAM_LOG = "warn,re_sdk::recording_stream=off"
+
+
+def viewer_env() -> dict[str, str]:
+    """The environment of a viewer this process starts: its own, less the log filter a Recorder
+    left in it. That filter hides the viewer's INFO lines, among them the web viewer's "Hosting a
+    web-viewer at ... connect at URL": ``replay --web`` from a process that recorded first (a
+    script, the test suite) served its viewer without ever saying where."""
+    env = dict(os.environ)
+    if env.get("RUST_LOG") == QUIET_STREAM_LOG:
+        del env["RUST_LOG"]
+    return env
 
 
 def viewer_executable() -> str:

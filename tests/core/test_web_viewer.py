@@ -129,6 +129,34 @@ def shows_a_recording(image: np.ndarray | None) -> bool:
     return (spread > 80).mean() > 0.002 and colours > 500
 
 
+def test_replay_web_says_where_it_serves_after_a_recording_in_the_calling_process(tmp_path):
+    """A process that recorded (a Recorder: a script, the test suite itself) has Rust's log
+    filter ``warn,...`` in its environment; a ``replay --web`` it starts used to hand it on to the
+    viewer, which then served without printing its URL (an INFO line): the suite's only failure
+    for two sessions, as the earlier tests record in-process."""
+    from ctrlbox.recording.writer import QUIET_STREAM_LOG
+
+    rrd = tmp_path / "run.rrd"
+    p = ctrlbox("run", "-c", "lqr", "--duration", "0.2", "--record", str(rrd))
+    assert p.returncode == 0, p.stderr
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    server = subprocess.Popen(
+        ctrlbox_command("replay", str(rrd), "--web"),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        env={**env, "NO_COLOR": "1", "BROWSER": "true", "RUST_LOG": QUIET_STREAM_LOG},
+    )  # fmt: skip
+    try:
+        assert _url(server, timeout=90).startswith("http://127.0.0.1:")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(server.pid, signal.SIGINT)
+        try:
+            server.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(server.pid, signal.SIGKILL)
+            server.communicate()
+
+
 # The web viewer's HTTP port is 9090 only while that is free (a second `replay --web`, or a viewer
 # left by something else, once made this test fail: ctrlbox.recording.reader.web_viewer_port).
 def test_the_web_viewer_shows_the_recording_in_chromium(tmp_path):
