@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
+from ctrlbox.analysis.records import STATS_FORMAT
 from ctrlbox.atomic import write_json
 
-STATS_FORMAT = "ctrlbox-dataset-stats"
 COVERAGE_BINS = 20
 # half-widths of the grid for (θ, α about upright, θ̇, α̇) on the Furuta stabilize task
 COVERAGE_RANGE = np.array([0.5, 0.5, 5.0, 10.0])

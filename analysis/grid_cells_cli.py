@@ -407,16 +407,13 @@ def verify_cmd(
     from rich.table import Table
 
     from ctrlbox.analysis import provenance as pv
-    from ctrlbox.analysis.grid import (
-        CellJob,
+    from ctrlbox.analysis.grid import CellJob, read_result, result_path, run_cell
+    from ctrlbox.analysis.records import (
         changed_code,
         code_version,
         cpu_model,
         dataset_sha256,
         head_commit,
-        read_result,
-        result_path,
-        run_cell,
     )
     from ctrlbox.learned.datasets import DatasetError
     from ctrlbox.learned.train import PRECISIONS, resolve_device, resolve_precision

@@ -67,7 +67,8 @@ def datasets_cmd(
     Example: ctrlbox grid datasets experiments/paper.toml
     """
     from ctrlbox.analysis.dataset_stats import write_dataset_stats
-    from ctrlbox.analysis.grid import collect_command, dataset_sha256, datasets_in_order
+    from ctrlbox.analysis.grid import collect_command, datasets_in_order
+    from ctrlbox.analysis.records import dataset_sha256
     from ctrlbox.analysis.result_files import DamagedFileError, load_dataset_stats
     from ctrlbox.learned.datasets import DatasetError, dataset_info
 
@@ -212,7 +213,7 @@ def run_cmd(
     if problem:
         fail(escape(problem))
     if jobs and jobs[0].code["git_commit"].endswith("+dirty") and not allow_dirty:
-        from ctrlbox.analysis.grid import SOURCE_ROOT, changed_code
+        from ctrlbox.analysis.records import SOURCE_ROOT, changed_code
 
         changed = changed_code()
         named = ", ".join(changed[:3]) + (f" and {len(changed) - 3} more" if changed[3:] else "")

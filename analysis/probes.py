@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
+from ctrlbox.analysis.records import PROBE_FORMAT, provenance
 from ctrlbox.atomic import write_json
 
-PROBE_FORMAT = "ctrlbox-probe"
 PHASE_EPISODES = 5
 PHASE_STRIDE = 2
 RTG_FRACTIONS = (0.25, 0.5, 0.75, 1.0, 1.25)  # target returns, as fractions of the data's best
@@ -117,7 +117,6 @@ def probe_cell(result: dict[str, Any], checkpoint: Path, out: Path) -> dict[str,
     cell = result["cell"]
     info = checkpoint_info(checkpoint)
     best = float(info.get("meta", {}).get("target_return", 0.0) or 0.0)
-    from ctrlbox.analysis.grid import provenance
 
     probe: dict[str, Any] = {"format": PROBE_FORMAT, "cell": cell, "best_return": best}
     probe.update(provenance(checkpoint))

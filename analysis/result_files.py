@@ -21,7 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from ctrlbox.analysis.grid import RESULT_FORMAT  # what the grid writes
+from ctrlbox.analysis.records import PROBE_FORMAT, RESULT_FORMAT, RIG_FORMAT, STATS_FORMAT
 from ctrlbox.learned.safe_read import UnusableFileError, read_file
 
 MAX_BYTES = 64 << 20  # a result file is ~50 kB, a dataset's statistics up to ~200 kB
@@ -373,7 +373,6 @@ def load_result(path: str | os.PathLike) -> dict[str, Any] | None:
 
 
 def load_probe(path: str | os.PathLike) -> dict[str, Any] | None:
-    from ctrlbox.analysis.probes import PROBE_FORMAT
 
     schema = obj(
         {"cell": PROBE_CELL},
@@ -391,14 +390,12 @@ def load_probe(path: str | os.PathLike) -> dict[str, Any] | None:
 
 
 def load_rig(path: str | os.PathLike) -> dict[str, Any] | None:
-    from ctrlbox.analysis.rig import RIG_FORMAT
 
     data = read_json(path)
     return None if data is None else checked(path, _with_format(RIG_ROW, RIG_FORMAT, True), data)
 
 
 def load_dataset_stats(path: str | os.PathLike) -> dict[str, Any] | None:
-    from ctrlbox.analysis.dataset_stats import STATS_FORMAT
 
     data = read_json(path)
     schema = _with_format(DATASET_STATS, STATS_FORMAT, False)

@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 
+from ctrlbox.analysis.records import RIG_FORMAT, provenance
 from ctrlbox.atomic import write_json
 
-RIG_FORMAT = "ctrlbox-rig-result"
 START_TIMEOUT_S = 60.0
 
 
@@ -179,7 +179,6 @@ def run_row(
         shown_path(checkpoint) if a == str(checkpoint) else a for a in run_args
     ]  # no path of this machine in a committed file
     command = " ".join(["ctrlbox", *shown, "--port", "rig"])
-    from ctrlbox.analysis.grid import provenance
 
     return {
         "format": RIG_FORMAT,

@@ -26,7 +26,8 @@ P99_GOAL_US = 2000.0  # at the default horizon (50)
 
 
 def _episode(controller, steps: int) -> tuple[float, np.ndarray, float]:
-    from ctrlbox.tasks.spec import reward, soft_arm_limit
+    from ctrlbox.targets.safety import soft_arm_limit
+    from ctrlbox.tasks.furuta import reward
 
     model, dt = controller.ctx.model, controller.ctx.dt
     x = np.random.default_rng(0).normal(0.0, 0.01, 4)  # the swing-up task's start

@@ -166,7 +166,7 @@ def run(
     from ctrlbox.results import EpisodeResult
     from ctrlbox.targets.base import SensorModel, TargetConfig, TargetError
     from ctrlbox.tasks import get_task
-    from ctrlbox.tasks.spec import start_region
+    from ctrlbox.tasks.furuta import start_region
 
     # Every number checked where it is parsed (typer's ranges let NaN and infinity through).
     check_number(handover_angle, "--handover-angle", 0.0, 180.0, low_open=True)

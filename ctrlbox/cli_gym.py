@@ -36,8 +36,7 @@ def run_gym(
     whether it was given (those are refused)."""
     from ctrlbox.controllers.base import ControlContext, ControllerError
     from ctrlbox.registry import make_controller
-    from ctrlbox.tasks import get_task
-    from ctrlbox.tasks.task import check_controller
+    from ctrlbox.tasks import check_controller, get_task
     from ctrlbox.tasks.vector import run_vector
 
     given = [flag for flag, used in furuta_only.items() if used]

@@ -274,28 +274,25 @@ def check_bf16_matmul(size: int = 256) -> Check:
     return Check("bf16 autocast", "ok", found)
 
 
-def check_precision() -> Check:
-    """The training precision the project picks here: learned/train.py's DEFAULT_PRECISION, after
-    its fall-back (``resolve_precision``: bf16 only on CUDA or a CPU with bf16 units)."""
-    try:
-        from ctrlbox.learned import train
-    except Exception as exc:
-        return Check(
-            "training precision", "missing", f"ctrlbox.learned not importable ({exc})",
-            "pip install -e '.[learned]'",
-        )  # fmt: skip
-    device = "cpu"
-    with contextlib.suppress(Exception):
-        device = train.resolve_device("auto")
-    default = train.DEFAULT_PRECISION
-    picked, note = train.resolve_precision(default, device)
-    found = f"default {default}; here {picked} on {device}"
-    if picked == default:
-        return Check("training precision", "ok", found)
-    return Check(
-        "training precision", "warning", f"{found} ({note})",
-        "none needed: --precision fp32 says so explicitly (bf16 needs AVX-512 bf16, AMX or CUDA)",
-    )  # fmt: skip
+CHECK_GROUP = "ctrlbox.checks"  # entry points: checks a plugin room adds, () -> Check
+
+
+def plugin_checks() -> list[Check]:
+    """The checks the plugin rooms register (group ``ctrlbox.checks``), by name; one that cannot
+    be loaded or run is reported as missing, naming the extra to install."""
+    from importlib.metadata import entry_points
+
+    out = []
+    for ep in sorted(entry_points(group=CHECK_GROUP), key=lambda e: e.name):
+        try:
+            out.append(ep.load()())
+        except Exception as exc:
+            room = ep.value.split(":")[0].split(".")[1] if ep.value.count(".") else ep.value
+            out.append(
+                Check(ep.name, "missing", f"{ep.value} not usable ({exc})",
+                      f"pip install -e '.[{room}]'")
+            )  # fmt: skip
+    return out
 
 
 def check_vulkan(env: Mapping[str, str], timeout: float = DOCTOR_VULKAN_TIMEOUT_S) -> Check:
@@ -437,7 +434,7 @@ def run_checks(
         check_cpu(cpuinfo),
         check_torch(env),
         check_bf16_matmul(),
-        check_precision(),
+        *plugin_checks(),
         check_vulkan(env),
         check_chromium(env),
         check_avr_gcc(env),

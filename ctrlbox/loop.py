@@ -17,7 +17,7 @@ import numpy as np
 from ctrlbox.controllers.base import Controller
 from ctrlbox.results import EpisodeResult, RunResult
 from ctrlbox.targets.base import Target, TargetError
-from ctrlbox.tasks.spec import Task, out_of_bounds, reward
+from ctrlbox.tasks.task import Task
 
 SPIN_NS = 300_000  # in real time, spin (not sleep) for the last 0.3 ms before each tick
 
@@ -191,7 +191,7 @@ def run(
     try:
         for first in range(0, cfg.episodes, cfg.batch_size):
             batch = starts[first : first + cfg.batch_size]
-            episodes, misses, stop = _run_batch(target, controller, batch, horizon, task.dt, cfg)
+            episodes, misses, stop = _run_batch(target, controller, batch, horizon, task, cfg)
             result.deadline_misses += misses
             for k, ep in enumerate(episodes):
                 result.episodes.append(ep)
@@ -215,10 +215,11 @@ def _run_batch(
     controller: Controller,
     x0: np.ndarray,
     horizon: int,
-    dt: float,
+    task: Task,
     cfg: LoopConfig,
 ) -> tuple[list[EpisodeResult], int, str | None]:
     n = x0.shape[0]
+    dt, reward, out_of_bounds = task.dt, task.reward, task.terminated
     # np.full, not np.zeros: zeros are mapped lazily, and a long run would then take its memory
     # page by page while it runs (and fail late, or pause a real-time step for a page fault).
     states = np.full((n, horizon + 1, 4), 0.0)

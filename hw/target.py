@@ -45,7 +45,8 @@ from ctrlbox.hw.link import DEVICE_SYSTEM_ID, PROTOCOL_VERSION, Link, heartbeat
 from ctrlbox.model import FurutaModel
 from ctrlbox.results import percentiles
 from ctrlbox.targets.base import TargetConfig, TargetError
-from ctrlbox.tasks.spec import from_upright, soft_arm_limit
+from ctrlbox.targets.safety import soft_arm_limit
+from ctrlbox.tasks.furuta import from_upright
 
 # The stale-state limit, in control periods: 50 = 200 ms at 250 Hz. Measured on the 2-core
 # development VM with two trainings at nice 19 (and other test runs) loading both cores, load

@@ -279,7 +279,7 @@ def tlog_to_episode(
     """
     # Imported here: filterpy/scipy take most of a second, and read_tlog does not need them.
     from ctrlbox.estimators import KalmanRateEstimator
-    from ctrlbox.tasks.spec import reward
+    from ctrlbox.tasks.furuta import reward
 
     seq = data.state_seq
     if len(seq) == 0:

@@ -136,7 +136,7 @@ def collect_classical(
             f"unknown action labels {action_labels!r}; valid: {', '.join(ACTION_LABELS)}"
         )
     from ctrlbox.registry import make_controller
-    from ctrlbox.tasks.task import check_controller
+    from ctrlbox.tasks import check_controller
 
     spec = get_task(task)
     check_controller(behavior, spec)

@@ -49,7 +49,7 @@ from ctrlbox.controllers.base import (
 )
 from ctrlbox.learned.controller_stream import StreamingStep
 from ctrlbox.tasks import get_task
-from ctrlbox.tasks.spec import observation as furuta_observation
+from ctrlbox.tasks.furuta import observation as furuta_observation
 
 WARMUP_STEPS = 2  # untimed: a model's first calls pay for its lazy set-up
 TIMED_STEPS = 30  # then timed, for fit_period's p99 (a window DLSTM: ~2 ms each, here)
@@ -338,7 +338,7 @@ class LearnedController(StreamingStep, ControllerBase):
         self._B, self._t = B, 0
         self._return_to_go = np.full(B, self.target_return / self.norm.return_scale, np.float32)
         # Furuta tasks: the observation computed straight into a preallocated buffer, as
-        # ctrlbox.tasks.spec.observation computes it (float64 cos/sin, then float32); other tasks
+        # ctrlbox.tasks.furuta.observation computes it (float64 cos/sin, then float32); other tasks
         # through the task. A Furuta task names that function as its ``observe``.
         self._furuta_obs = S == 6 and self.task.observe in (None, furuta_observation)
         self._obs64 = np.empty((B, S), np.float64)

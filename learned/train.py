@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from ctrlbox.atomic import write_json
+from ctrlbox.doctor import BF16_FLAGS
 
 PAPER_BATCH = {"dt": 64, "dlstm": 64, "bc": 128}
 PRECISIONS = ("fp32", "bf16")
@@ -84,7 +85,7 @@ def bf16_supported(device: str) -> bool:
         flags = Path("/proc/cpuinfo").read_text()
     except OSError:
         return False
-    return any(f" {flag}" in flags for flag in ("avx512_bf16", "amx_bf16"))
+    return any(f" {flag}" in flags for flag in BF16_FLAGS)
 
 
 def resolve_precision(name: str, device: str) -> tuple[str, str | None]:

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from ctrlbox.model.params import FurutaParams
-from ctrlbox.tasks.spec import CONTROL_RATE_HZ
+from ctrlbox.tasks.furuta import CONTROL_RATE_HZ
 
 # The input plot spans the amplifier's range and a fifth more: the voltage that reached the motor
 # always fits, and so does a command the clamp cut by up to a fifth (a swing-up's -5.4 V).

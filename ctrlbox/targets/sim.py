@@ -8,7 +8,7 @@ import numpy as np
 
 from ctrlbox.model import FurutaModel
 from ctrlbox.targets.base import TargetConfig
-from ctrlbox.tasks.spec import soft_arm_limit
+from ctrlbox.targets.safety import soft_arm_limit
 
 
 class SimTarget:

@@ -2,10 +2,9 @@
 
 Importing this module registers both ids, so that ``gymnasium.make("ctrlbox/FurutaSwingUp-v0")``
 works after it; ``gymnasium.make("ctrlbox.tasks.envs:ctrlbox/FurutaSwingUp-v0")`` imports it on the
-fly. The task itself (start distribution, reward, termination box, soft arm limit, observation) is
-defined once in :mod:`ctrlbox.tasks.spec`; the environment step uses scalar twins of those
-functions, because the vectorized numpy versions cost several µs each for a single state, more than
-the whole physics step. ``tests/core/test_envs.py`` checks that the twins equal the spec.
+fly. The task (start distribution, reward, termination box, observation) is
+:mod:`ctrlbox.tasks.furuta`'s and what reaches the motor :mod:`ctrlbox.targets.safety`'s: the
+environment's step calls their one-state forms.
 """
 
 from __future__ import annotations
@@ -19,63 +18,9 @@ from gymnasium import spaces
 from gymnasium.envs.registration import register, registry
 
 from ctrlbox.model import FurutaModel, FurutaParams
-from ctrlbox.tasks.spec import (
-    ARM_LIMIT_GAIN,
-    ARM_SOFT_LIMIT,
-    STATE_BOUNDS,
-    TASKS,
-    VOLTAGE_LIMIT,
-    get_task,
-)
-
-_TWO_PI = 2.0 * math.pi
-_THETA_MAX, _ALPHA_MAX, _THETA_DOT_MAX, _ALPHA_DOT_MAX = (float(b) for b in STATE_BOUNDS)
-
-
-# ---------------------------------------------------------------------- scalar twins of spec.py
-def step_reward(
-    theta: float, alpha: float, theta_dot: float, alpha_dot: float, u: float, dt: float
-) -> float:
-    """Scalar :func:`ctrlbox.tasks.spec.reward`: ``exp(−cost)·dt`` for one state and action."""
-    err_alpha = alpha % _TWO_PI - math.pi
-    # Same grouping as the spec, so that the cost agrees to the last bit.
-    cost = (
-        err_alpha * err_alpha
-        + 5e-3 * (alpha_dot * alpha_dot)
-        + 0.1 * (theta * theta)
-        + 2e-2 * (theta_dot * theta_dot)
-        + 3e-3 * (u * u)
-    )
-    return math.exp(-cost) * dt
-
-
-def motor_voltage(
-    theta: float, theta_dot: float, u: float, voltage_limit: float = VOLTAGE_LIMIT
-) -> float:
-    """Scalar :func:`ctrlbox.tasks.spec.soft_arm_limit`: the command that reaches the motor (V)."""
-    abs_theta = abs(theta)
-    if abs_theta > ARM_SOFT_LIMIT and theta * theta_dot > 0.0:
-        u = -ARM_LIMIT_GAIN * (abs_theta - ARM_SOFT_LIMIT) * math.copysign(1.0, theta)
-    return min(max(u, -voltage_limit), voltage_limit)
-
-
-def out_of_box(theta: float, alpha: float, theta_dot: float, alpha_dot: float) -> bool:
-    """Scalar :func:`ctrlbox.tasks.spec.out_of_bounds`: has the state left the termination box?"""
-    # Written as "not inside" so that a NaN state counts as out of the box.
-    return not (
-        abs(theta) <= _THETA_MAX
-        and abs(alpha) <= _ALPHA_MAX
-        and abs(theta_dot) <= _THETA_DOT_MAX
-        and abs(alpha_dot) <= _ALPHA_DOT_MAX
-    )
-
-
-def observe(theta: float, alpha: float, theta_dot: float, alpha_dot: float) -> np.ndarray:
-    """Scalar :func:`ctrlbox.tasks.spec.observation`: ``[cos θ, sin θ, cos α, sin α, θ̇, α̇]``."""
-    return np.array(
-        [math.cos(theta), math.sin(theta), math.cos(alpha), math.sin(alpha), theta_dot, alpha_dot],
-        dtype=np.float32,
-    )
+from ctrlbox.targets.safety import motor_voltage
+from ctrlbox.tasks import TASKS, get_task
+from ctrlbox.tasks.furuta import observe, out_of_box, step_reward
 
 
 # ---------------------------------------------------------------------- the environment

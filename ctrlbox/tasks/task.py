@@ -23,9 +23,9 @@ import numpy as np
 KINDS = ("furuta", "gym")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Task:
-    """A task (see the module docstring for the two kinds).
+    """A task (see the module docstring for the two kinds); every field by keyword.
 
     name, description : how the command line names and describes it.
     sample_start : start distribution of a ``furuta`` task, ``(rng, n) -> (n, 4)`` states; None
@@ -37,36 +37,44 @@ class Task:
         environment's observation).
     obs_dim, act_dim : the learned policy's observation and action sizes.
     max_action : bound of the action (V or N·m); the learned heads are ``tanh × max_action``.
+    observe : map from what a controller sees (B, state_dim) to the policy's observation
+        (B, obs_dim), float32.
+    reward, terminated : a ``furuta`` task's step reward ``(x (B, 4), u (B,), dt) -> (B,)`` and
+        termination test ``x -> (B,) bool``, which the loop applies; None for a ``gym`` task,
+        whose environment rewards and ends its episodes itself.
     experts : registered controllers (or ``A+B`` handovers) that solve the task, best first.
     return_scale : returns-to-go are divided by it before a return-conditioned model sees them.
     max_step_reward : the most one step can earn (None: ``dt``, the Furuta reward's bound).
     obs_dtype : dtype of the environment's observations (what datasets store).
-    observe : map from what a controller sees (B, state_dim) to the policy's observation
-        (B, obs_dim), float32; None: the Furuta observation.
     """
 
     name: str
     description: str
+    horizon: int
+    rate_hz: float
+    env_id: str
+    kind: str
+    state_dim: int
+    obs_dim: int
+    act_dim: int
+    max_action: float
+    observe: Callable[[np.ndarray], np.ndarray]
     sample_start: Callable[[np.random.Generator, int], np.ndarray] | None = None
-    horizon: int = 1500
-    rate_hz: float = 250.0
-    env_id: str = ""
-    kind: str = "furuta"
-    state_dim: int = 4
-    obs_dim: int = 6
-    act_dim: int = 1
-    max_action: float = 5.0
+    reward: Callable[[np.ndarray, np.ndarray, float], np.ndarray] | None = None
+    terminated: Callable[[np.ndarray], np.ndarray] | None = None
     experts: tuple[str, ...] = ()
     return_scale: float = 1.0
     max_step_reward: float | None = None
     obs_dtype: str = "float32"
-    observe: Callable[[np.ndarray], np.ndarray] | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise ValueError(f"unknown task kind {self.kind!r}; valid kinds: {', '.join(KINDS)}")
-        if self.kind == "furuta" and self.sample_start is None:
-            raise ValueError(f"furuta task {self.name!r} needs a start distribution")
+        if self.kind == "furuta" and None in (self.sample_start, self.reward, self.terminated):
+            raise ValueError(
+                f"furuta task {self.name!r} needs a start distribution, a reward and a "
+                "termination test (ctrlbox.tasks.furuta.furuta_task gives the Furuta ones)"
+            )
 
     @property
     def dt(self) -> float:
@@ -84,10 +92,6 @@ class Task:
 
     def observation(self, x: np.ndarray) -> np.ndarray:
         """The policy's observation (B, obs_dim) or (obs_dim,), float32, of controller inputs."""
-        if self.observe is None:
-            from ctrlbox.tasks.spec import observation
-
-            return observation(x)
         return self.observe(x)
 
     def check_input(self, x: np.ndarray) -> np.ndarray:
@@ -101,24 +105,3 @@ class Task:
                 f"(B, {self.state_dim}), got {x.shape}"
             )
         return x
-
-
-def check_controller(name: str, task: Task) -> None:
-    """Raise ValueError unless the registered controller ``name`` (or ``A+B`` handover) runs on
-    ``task``. A controller class says where it runs with ``tasks``, a tuple of task names (None:
-    any task, e.g. a learned policy, which its checkpoint ties to one); a class without it is a
-    Furuta controller (the protocol's original (B, 4) state estimates and volts)."""
-    from ctrlbox.registry import controller_class
-    from ctrlbox.tasks.spec import TASKS
-
-    parts = name.split("+")
-    if task.is_gym and len(parts) > 1:
-        raise ValueError(f"a handover pair ({name}) runs on the Furuta tasks, not on {task.name!r}")
-    furuta = tuple(t.name for t in TASKS.values() if t.kind == "furuta")
-    for part in parts:
-        tasks = getattr(controller_class(part), "tasks", furuta)
-        if tasks is not None and task.name not in tasks:
-            raise ValueError(
-                f"controller {part!r} runs on {', '.join(tasks)}, not on {task.name!r}; "
-                f"{task.name}'s experts: {', '.join(task.experts)}"
-            )

@@ -15,7 +15,8 @@ import pytest
 from clitools import ctrlbox
 
 from ctrlbox.analysis.experiment import load_experiment
-from ctrlbox.analysis.grid import RESULT_FORMAT, cell_state, result_path
+from ctrlbox.analysis.grid import cell_state, result_path
+from ctrlbox.analysis.records import RESULT_FORMAT
 
 REPO = Path(__file__).resolve().parents[2]
 

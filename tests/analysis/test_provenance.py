@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from ctrlbox.analysis import grid
+from ctrlbox.analysis import records
 
 
 @pytest.fixture
@@ -27,24 +27,24 @@ def dataset(tmp_path, monkeypatch):
 
 
 def test_a_dataset_written_again_at_another_hour_hashes_the_same(dataset):
-    before = grid.dataset_sha256("x")
+    before = records.dataset_sha256("x")
     path = dataset / "data" / "metadata.json"
     meta = json.loads(path.read_text())
     meta["ctrlbox"].update(created="2026-12-20T11:16:26+00:00", collect_wall_s=99.0)
     path.write_text(json.dumps(meta, indent=2))  # other timings, other layout
-    assert grid.dataset_sha256("x") == before
+    assert records.dataset_sha256("x") == before
 
 
 def test_a_dataset_with_other_data_hashes_differently(dataset):
-    before = grid.dataset_sha256("x")
+    before = records.dataset_sha256("x")
     (dataset / "data" / "0" / "part-0.arrow").write_bytes(b"\x00\x01\x03episode")
-    changed = grid.dataset_sha256("x")
+    changed = records.dataset_sha256("x")
     assert changed != before
     path = dataset / "data" / "metadata.json"
     meta = json.loads(path.read_text())
     meta["ctrlbox"]["returns"] = [2.0]  # what the metadata says of the data counts
     path.write_text(json.dumps(meta))
-    assert grid.dataset_sha256("x") != changed
+    assert records.dataset_sha256("x") != changed
 
 
 def _git(root, *args):
@@ -59,16 +59,16 @@ def test_the_commit_is_dirty_for_changed_code_and_clean_for_changed_results(tmp_
     _git(root, "init", "-q")
     _git(root, "add", ".")
     _git(root, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "init")
-    clean = grid.code_version(root)["git_commit"]
+    clean = records.code_version(root)["git_commit"]
     assert len(clean) == 40 and "dirty" not in clean
     (root / "analysis" / "results" / "cell.json").write_text('{"mean": 1}\n')
-    assert grid.code_version(root)["git_commit"] == clean  # a result changed: still clean
+    assert records.code_version(root)["git_commit"] == clean  # a result changed: still clean
     (root / "code.py").write_text("x = 2\n")
-    assert grid.code_version(root)["git_commit"] == clean + "+dirty"
+    assert records.code_version(root)["git_commit"] == clean + "+dirty"
 
 
 def test_the_cpu_is_recorded_with_its_bf16_units():
-    cpu = grid.code_version()["cpu"]
+    cpu = records.code_version()["cpu"]
     flags = Path("/proc/cpuinfo").read_text()
     assert ("avx512_bf16" in cpu) == ("avx512_bf16" in flags)
     assert ("amx_bf16" in cpu) == ("amx_bf16" in flags)

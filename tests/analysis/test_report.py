@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from ctrlbox.analysis.experiment import load_experiment
-from ctrlbox.analysis.grid import RESULT_FORMAT
+from ctrlbox.analysis.records import RESULT_FORMAT
 
 EXPERIMENT = """\
 [budgets.cpu]
@@ -298,9 +298,9 @@ def test_the_conclusion_says_where_the_target_return_moves_the_return(tmp_path):
 
 
 def test_the_rig_table_holds_each_seed_an_interval_over_seeds_and_what_is_missing(tmp_path):
+    from ctrlbox.analysis.records import RIG_FORMAT
     from ctrlbox.analysis.report import read_inputs
     from ctrlbox.analysis.report_tables import rig_table
-    from ctrlbox.analysis.rig import RIG_FORMAT
 
     exp_path = tmp_path / "exp.toml"
     exp_path.write_text(

@@ -13,7 +13,7 @@ from types import SimpleNamespace
 import pytest
 
 from ctrlbox.analysis.experiment import load_experiment
-from ctrlbox.analysis.grid import RESULT_FORMAT
+from ctrlbox.analysis.records import RESULT_FORMAT
 
 EXPERIMENT = """\
 [budgets.cpu]

@@ -135,7 +135,9 @@ def test_bf16_autocast_matmul_runs_and_the_precision_follows_the_cpu_flags():
     pytest.importorskip("torch")
     matmul = doctor.check_bf16_matmul(size=64)
     assert matmul.status == "ok" and "bf16" in matmul.found and "fp32" in matmul.found
-    precision = doctor.check_precision()
+    from ctrlbox.learned.checks import check_precision
+
+    precision = check_precision()
     # The project's rule, read independently: bf16 where /proc/cpuinfo shows AVX-512 bf16 or AMX.
     try:
         flags = Path("/proc/cpuinfo").read_text().split()

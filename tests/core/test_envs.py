@@ -13,21 +13,18 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from ctrlbox import FurutaModel, FurutaParams
+from ctrlbox.targets.safety import motor_voltage, soft_arm_limit
 from ctrlbox.tasks import envs
-from ctrlbox.tasks.envs import (
-    FurutaEnv,
-    motor_voltage,
-    observe,
-    out_of_box,
-    step_reward,
-)
-from ctrlbox.tasks.spec import (
+from ctrlbox.tasks.envs import FurutaEnv
+from ctrlbox.tasks.furuta import (
     HORIZON,
     STATE_BOUNDS,
     observation,
+    observe,
     out_of_bounds,
+    out_of_box,
     reward,
-    soft_arm_limit,
+    step_reward,
 )
 
 IDS = ["ctrlbox/FurutaSwingUp-v0", "ctrlbox/FurutaStabilize-v0"]

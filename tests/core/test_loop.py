@@ -84,13 +84,13 @@ class ConstantController:
 
 
 def test_termination_ends_the_episode_and_counts_no_later_reward():
-    from ctrlbox.tasks import Task
+    from ctrlbox.tasks.furuta import furuta_task
 
     # The arm starts just inside the rate bound (30 rad/s) and is driven outward.
     def fast_arm(rng, n):
         return np.tile([0.0, 0.0, 29.0, 0.0], (n, 1)) + rng.uniform(0, 0.5, (n, 4))
 
-    task = Task("fast-arm", "leaves the box", fast_arm)
+    task = furuta_task("fast-arm", "leaves the box", fast_arm)
     result = run(SimTarget(MODEL, DT), ConstantController(5.0), task, LoopConfig(episodes=3))
     for ep in result.episodes:
         assert ep.terminated and 1 <= ep.steps < 100

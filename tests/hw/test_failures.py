@@ -118,7 +118,7 @@ def test_stabilize_with_a_takeover_starts_hanging(emulator):
 
 
 def test_the_start_region_is_the_tasks_starts_plus_a_margin():
-    from ctrlbox.tasks.spec import STABILIZE_START, from_upright, start_region
+    from ctrlbox.tasks.furuta import STABILIZE_START, from_upright, start_region
 
     region = start_region("stabilize")
     assert region is not None and np.degrees(region) == pytest.approx(15.0)

@@ -371,7 +371,8 @@ def test_the_termination_box_is_checked_once_a_step(emulator, monkeypatch):
     import ctrlbox.loop as loop
     from ctrlbox.model import FurutaModel
     from ctrlbox.targets.base import TargetConfig
-    from ctrlbox.tasks.spec import get_task, out_of_bounds
+    from ctrlbox.tasks import get_task
+    from ctrlbox.tasks.furuta import out_of_bounds
 
     calls = []
 

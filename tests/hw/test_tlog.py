@@ -14,7 +14,7 @@ from ctrlbox import recording
 from ctrlbox.hw import dialect, tlog
 from ctrlbox.hw.link import DEVICE_SYSTEM_ID, FdStream, Link
 from ctrlbox.hw.tlog import read_tlog, round_trip_us, tlog_to_episode
-from ctrlbox.tasks.spec import reward
+from ctrlbox.tasks.furuta import reward
 
 MAV = dialect.load()
 RECEIVED = [*range(0, 10), *range(13, 30)]  # state seq 10, 11, 12 lost on the wire

@@ -191,7 +191,7 @@ seeds = [0]
 
 def test_grid_probe_and_ship_end_in_one_line_on_a_damaged_checkpoint(ckpt, dataset, tmp_path):
     from ctrlbox.analysis.experiment import load_experiment
-    from ctrlbox.analysis.grid import RESULT_FORMAT
+    from ctrlbox.analysis.records import RESULT_FORMAT
 
     exp_path = tmp_path / "exp.toml"
     exp_path.write_text(GRID.format(dataset=dataset))

@@ -1,6 +1,8 @@
-"""The task registry, and the Furuta tasks: start distributions, reward, termination box and the
-soft arm limit. (The gymnasium tasks are in :mod:`ctrlbox.tasks.gym_tasks`; :class:`Task` says what
-every task brings.)
+"""The Furuta tasks (``swingup``, ``stabilize``): their constants, start distributions, reward,
+termination box and observation, each written once, in a batch form (the loop, datasets) and a
+one-state form in floats (the gymnasium environments' step, where numpy's batch form costs
+several µs for one state, more than the physics step; ``tests/core/test_envs.py`` checks that
+both agree to the last bit).
 
 Both tasks run 1500 steps at 250 Hz (6 s). The reward of a step is ``exp(−cost)·dt`` on the state
 before the step and the controller's unclipped action, so an episode returns at most 6.0:
@@ -8,35 +10,54 @@ before the step and the controller's unclipped action, so an episode returns at 
     cost = (α mod 2π − π)² + 5e-3 α̇² + 0.1 θ² + 2e-2 θ̇² + 3e-3 u²
 
 An episode ends early when the state leaves the box |θ| ≤ 2, |α| ≤ 4π, |θ̇| ≤ 30, |α̇| ≤ 40.
+What reaches the motor (the soft arm limit, the voltage clamp) is the targets' law
+(:mod:`ctrlbox.targets.safety`), not the task's.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
+
 import numpy as np
 
-from ctrlbox.tasks.gym_tasks import GYM_TASKS
+from ctrlbox.targets.safety import VOLTAGE_LIMIT
 from ctrlbox.tasks.task import Task
 
 CONTROL_RATE_HZ = 250.0
 HORIZON = 1500
-STATE_BOUNDS = np.array([2.0, 4 * np.pi, 30.0, 40.0])
-ARM_SOFT_LIMIT = 1.0  # rad
-ARM_LIMIT_GAIN = 10.0  # V/rad
-VOLTAGE_LIMIT = 5.0  # V
+STATE_BOUNDS = np.array([2.0, 4 * np.pi, 30.0, 40.0])  # |θ|, |α|, |θ̇|, |α̇|
+# The cost's weights: on (α mod 2π − π)², α̇², θ², θ̇², u².
+W_ALPHA, W_ALPHA_DOT, W_THETA, W_THETA_DOT, W_U = 1.0, 5e-3, 0.1, 2e-2, 3e-3
+
+_TWO_PI = 2.0 * math.pi
+_THETA_MAX, _ALPHA_MAX, _THETA_DOT_MAX, _ALPHA_DOT_MAX = (float(b) for b in STATE_BOUNDS)
+
+
+def _cost(theta, alpha, theta_dot, alpha_dot, u):
+    """The step cost of floats or arrays (one expression, so both forms agree bit for bit)."""
+    err_alpha = alpha % _TWO_PI - math.pi
+    return (
+        W_ALPHA * (err_alpha * err_alpha)
+        + W_ALPHA_DOT * (alpha_dot * alpha_dot)
+        + W_THETA * (theta * theta)
+        + W_THETA_DOT * (theta_dot * theta_dot)
+        + W_U * (u * u)
+    )
 
 
 def reward(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
     """``exp(−cost)·dt`` for states ``x`` (B, 4) and unclipped actions ``u`` (B,)."""
     x = np.atleast_2d(x)
-    err_alpha = np.mod(x[:, 1], 2 * np.pi) - np.pi
-    cost = (
-        err_alpha**2
-        + 5e-3 * x[:, 3] ** 2
-        + 0.1 * x[:, 0] ** 2
-        + 2e-2 * x[:, 2] ** 2
-        + 3e-3 * np.asarray(u, dtype=float).reshape(-1) ** 2
-    )
-    return np.exp(-cost) * dt
+    u = np.asarray(u, dtype=float).reshape(-1)
+    return np.exp(-_cost(x[:, 0], x[:, 1], x[:, 2], x[:, 3], u)) * dt
+
+
+def step_reward(
+    theta: float, alpha: float, theta_dot: float, alpha_dot: float, u: float, dt: float
+) -> float:
+    """:func:`reward` of one state and action, in floats."""
+    return math.exp(-_cost(theta, alpha, theta_dot, alpha_dot, u)) * dt
 
 
 def out_of_bounds(x: np.ndarray) -> np.ndarray:
@@ -44,20 +65,15 @@ def out_of_bounds(x: np.ndarray) -> np.ndarray:
     return ~np.all(np.abs(np.atleast_2d(x)) <= STATE_BOUNDS, axis=1)
 
 
-def soft_arm_limit(
-    x: np.ndarray, u: np.ndarray, voltage_limit: float = VOLTAGE_LIMIT
-) -> np.ndarray:
-    """The command that reaches the motor: the paper's soft arm limit, then the voltage clamp.
-
-    When |θ| > 1 rad and the arm moves outward, the controller's command is replaced by
-    ``−10 V/rad · (|θ| − 1) · sign θ``; the result is clipped to ±``voltage_limit``.
-    """
-    x = np.atleast_2d(x)
-    u = np.asarray(u, dtype=float).reshape(-1)
-    theta, theta_dot = x[:, 0], x[:, 2]
-    outward = (np.abs(theta) > ARM_SOFT_LIMIT) & (theta * theta_dot > 0)
-    pushback = -ARM_LIMIT_GAIN * (np.abs(theta) - ARM_SOFT_LIMIT) * np.sign(theta)
-    return np.clip(np.where(outward, pushback, u), -voltage_limit, voltage_limit)
+def out_of_box(theta: float, alpha: float, theta_dot: float, alpha_dot: float) -> bool:
+    """:func:`out_of_bounds` of one state, in floats."""
+    # Written as "not inside" so that a NaN state counts as out of the box.
+    return not (
+        abs(theta) <= _THETA_MAX
+        and abs(alpha) <= _ALPHA_MAX
+        and abs(theta_dot) <= _THETA_DOT_MAX
+        and abs(alpha_dot) <= _ALPHA_DOT_MAX
+    )
 
 
 def observation(x: np.ndarray) -> np.ndarray:
@@ -75,6 +91,14 @@ def observation(x: np.ndarray) -> np.ndarray:
         axis=-1,
     )
     return obs.astype(np.float32)
+
+
+def observe(theta: float, alpha: float, theta_dot: float, alpha_dot: float) -> np.ndarray:
+    """:func:`observation` of one state, from floats."""
+    return np.array(
+        [math.cos(theta), math.sin(theta), math.cos(alpha), math.sin(alpha), theta_dot, alpha_dot],
+        dtype=np.float32,
+    )
 
 
 def _start_swingup(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -110,11 +134,19 @@ def _start_stabilize(rng: np.random.Generator, n: int) -> np.ndarray:
     return x
 
 
-def _furuta(name: str, description: str, start, env_id: str, experts: tuple[str, ...]) -> Task:
+def furuta_task(
+    name: str,
+    description: str,
+    start: Callable[[np.random.Generator, int], np.ndarray],
+    env_id: str = "",
+    experts: tuple[str, ...] = (),
+) -> Task:
+    """A task on the Furuta plant: its reward, box and observation, 1500 steps at 250 Hz, volts
+    within the rig's limit; ``start`` draws its start states (``(rng, n) -> (n, 4)``)."""
     return Task(
-        name,
-        description,
-        start,
+        name=name,
+        description=description,
+        sample_start=start,
         horizon=HORIZON,
         rate_hz=CONTROL_RATE_HZ,
         env_id=env_id,
@@ -126,33 +158,24 @@ def _furuta(name: str, description: str, start, env_id: str, experts: tuple[str,
         experts=experts,
         return_scale=1.0,
         observe=observation,
+        reward=reward,
+        terminated=out_of_bounds,
     )
 
 
-TASKS: dict[str, Task] = {
-    "swingup": _furuta(
+FURUTA_TASKS: dict[str, Task] = {
+    "swingup": furuta_task(
         "swingup",
         "swing up from hanging and hold upright",
         _start_swingup,
         "ctrlbox/FurutaSwingUp-v0",
         ("energy+lqr",),
     ),
-    "stabilize": _furuta(
+    "stabilize": furuta_task(
         "stabilize",
         "hold upright from a small offset",
         _start_stabilize,
         "ctrlbox/FurutaStabilize-v0",
         ("lqr",),
     ),
-    **GYM_TASKS,
 }
-
-
-def get_task(name: str | Task) -> Task:
-    """The task called ``name`` (a :class:`Task` is returned as it is); an unknown name lists the
-    valid ones."""
-    if isinstance(name, Task):
-        return name
-    if name not in TASKS:
-        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}")
-    return TASKS[name]
