@@ -121,7 +121,7 @@ def _git(root: Path, *args: str) -> str:
 def grid_in_repo(repo: Path, *args: str) -> subprocess.CompletedProcess:
     """``ctrlbox ARGS`` with ``repo`` as the checkout whose commit results record."""
     code = (
-        "import sys; from pathlib import Path; import ctrlbox.analysis.grid as g; "
+        "import sys; from pathlib import Path; import ctrlbox.analysis.records as g; "
         "g.SOURCE_ROOT = Path(sys.argv.pop(1)); sys.argv[0] = 'ctrlbox'; "
         "from ctrlbox.cli import main; main()"
     )
