@@ -129,6 +129,31 @@ def shows_a_recording(image: np.ndarray | None) -> bool:
     return (spread > 80).mean() > 0.002 and colours > 500
 
 
+def web_replay(rrd, **env: str) -> subprocess.Popen:
+    """``ctrlbox replay RRD --web`` in a session of its own, without a display. NO_COLOR: Rerun's
+    log lines without escape codes, so the URL is plain to find; BROWSER=true: Rerun's attempt to
+    open a browser does nothing."""
+    base = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    return subprocess.Popen(
+        ctrlbox_command("replay", str(rrd), "--web"),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+        env={**base, "NO_COLOR": "1", "BROWSER": "true", **env},
+    )  # fmt: skip
+
+
+def end_web_replay(server: subprocess.Popen) -> str:
+    """Ctrl-C to the replay's group (a replay that ended already is fine); its stderr. A viewer
+    that outlives Ctrl-C by 20 s is killed and fails the test."""
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(server.pid, signal.SIGINT)
+    try:
+        return server.communicate(timeout=20)[1]
+    except subprocess.TimeoutExpired:
+        os.killpg(server.pid, signal.SIGKILL)
+        server.communicate()
+        raise AssertionError("replay --web did not end on Ctrl-C within 20 s") from None
+
+
 def test_replay_web_says_where_it_serves_after_a_recording_in_the_calling_process(tmp_path):
     """A process that recorded (a Recorder: a script, the test suite itself) has Rust's log
     filter ``warn,...`` in its environment; a ``replay --web`` it starts used to hand it on to the
@@ -139,22 +164,11 @@ def test_replay_web_says_where_it_serves_after_a_recording_in_the_calling_proces
     rrd = tmp_path / "run.rrd"
     p = ctrlbox("run", "-c", "lqr", "--duration", "0.2", "--record", str(rrd))
     assert p.returncode == 0, p.stderr
-    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    server = subprocess.Popen(
-        ctrlbox_command("replay", str(rrd), "--web"),
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-        env={**env, "NO_COLOR": "1", "BROWSER": "true", "RUST_LOG": QUIET_STREAM_LOG},
-    )  # fmt: skip
+    server = web_replay(rrd, RUST_LOG=QUIET_STREAM_LOG)
     try:
         assert _url(server, timeout=90).startswith("http://127.0.0.1:")
     finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(server.pid, signal.SIGINT)
-        try:
-            server.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
-            os.killpg(server.pid, signal.SIGKILL)
-            server.communicate()
+        end_web_replay(server)
 
 
 # The web viewer's HTTP port is 9090 only while that is free (a second `replay --web`, or a viewer
@@ -169,14 +183,7 @@ def test_the_web_viewer_shows_the_recording_in_chromium(tmp_path):
     rrd = tmp_path / "run.rrd"
     p = ctrlbox("run", "-c", "energy", "--handover", "lqr", "--record", str(rrd))
     assert p.returncode == 0, p.stderr
-    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    # NO_COLOR: Rerun's log lines without escape codes, so the URL is plain to find; BROWSER=true:
-    # Rerun's attempt to open a browser does nothing.
-    server = subprocess.Popen(
-        ctrlbox_command("replay", str(rrd), "--web"),
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        env={**env, "NO_COLOR": "1", "BROWSER": "true"}, start_new_session=True,
-    )  # fmt: skip
+    server = web_replay(rrd)
     browser = None
     try:
         url = _url(server)
@@ -194,14 +201,7 @@ def test_the_web_viewer_shows_the_recording_in_chromium(tmp_path):
     finally:
         if browser is not None:
             browser.close()
-        with contextlib.suppress(ProcessLookupError):  # a replay that ended already
-            os.killpg(server.pid, signal.SIGINT)
-        try:
-            _, err = server.communicate(timeout=20)
-        except subprocess.TimeoutExpired:  # the viewer outlived Ctrl-C of replay
-            os.killpg(server.pid, signal.SIGKILL)
-            server.communicate()
-            raise
+        err = end_web_replay(server)
     assert serving, f"replay returned while its web viewer was in use: {err}"
     assert shows_a_recording(image), "no coloured plots: an error page or a viewer still loading"
     assert server.returncode == 0, err  # Ctrl-C ends a web viewer normally
