@@ -355,6 +355,15 @@ def print_summary(s: dict, console: Console) -> None:
         if "rtt_us" in stats:
             rtt = stats["rtt_us"]
             table.add_row("round trip p50 / p99", f"{rtt['p50']:.0f} / {rtt['p99']:.0f} µs")
+    for key, value in (s.get("controller_stats") or {}).items():
+        label = key.replace("_us", "").replace("_", " ")
+        if isinstance(value, dict):  # a timing: {p50, p99, max} in µs
+            table.add_row(
+                f"{label} p50 / p99 / max",
+                f"{value['p50']:.0f} / {value['p99']:.0f} / {value['max']:.0f} µs",
+            )
+        else:
+            table.add_row(label, str(value))
     if s.get("stop_reason"):
         table.add_row("stopped", s["stop_reason"])
     console.print(table)

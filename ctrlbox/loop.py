@@ -207,7 +207,22 @@ def run(
         stats = getattr(target, "stats", None)
         if callable(stats):
             result.target_stats = stats()
+        result.controller_stats = controller_stats(controller)
     return result
+
+
+def controller_stats(controller: object) -> dict | None:
+    """What ``controller`` and those it wraps counted (their ``stats()``, merged), or None.
+
+    Each key names its controller (``mpc_fallbacks``), so a handover's two parts do not clash;
+    a count is an int, a timing a ``{p50, p99, max}`` dict.
+    """
+    merged: dict = {}
+    for part in _parts(controller):
+        stats = getattr(part, "stats", None)
+        if callable(stats):
+            merged.update(stats())
+    return merged or None
 
 
 def _run_batch(

@@ -71,6 +71,7 @@ class RunResult:
     stop_reason: str | None = None
     paced: bool = False
     target_stats: dict | None = None
+    controller_stats: dict | None = None  # what the controllers counted (an MPC's solves, ...)
 
     @property
     def returns(self) -> np.ndarray:
@@ -107,6 +108,7 @@ class RunResult:
             "batch_size": self.batch_size,
             "stop_reason": self.stop_reason,
             "target_stats": self.target_stats,
+            "controller_stats": self.controller_stats,
         }
 
 

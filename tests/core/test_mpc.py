@@ -189,3 +189,25 @@ def test_cli_eval_swingup_three_episodes():
     summary = json.loads(done.stdout.strip().splitlines()[-1])
     assert summary["terminated"] == [False] * 3
     assert min(summary["returns"]) > 5.4
+
+
+def test_the_run_summary_shows_the_solver_counts_and_times():
+    """`ctrlbox run -c mpc`: its solves, unconverged solves, fallbacks and solve times are in
+    the summary table and the JSON (``controller_stats``), as the controller counted them; a
+    solver starved of iterations (qp_iter=1) falls back on every tick and the summary says so."""
+    import json
+
+    args = ("run", "-c", "mpc", "--task", "stabilize", "--duration", "0.2", "--json")
+    p = ctrlbox(*args)
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    stats = s["controller_stats"]
+    assert stats["mpc_solves"] == s["steps"][0] == 50 and stats["mpc_fallbacks"] == 0
+    solve = stats["mpc_solve_us"]
+    assert 0 < solve["p50"] <= solve["p99"] <= solve["max"]
+    table = p.stdout + p.stderr  # the table goes to stderr when --json takes stdout
+    assert "mpc fallbacks" in table and "mpc solve p50 / p99 / max" in table
+    starved = ctrlbox(*args, "-o", "qp_iter=1", "-o", "warmup_iter=0")
+    assert starved.returncode == 0, starved.stderr
+    counts = json.loads(starved.stdout.strip().splitlines()[-1])["controller_stats"]
+    assert counts["mpc_fallbacks"] == 50
