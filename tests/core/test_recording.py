@@ -335,3 +335,34 @@ def test_import_does_not_load_rerun():
     code = "import ctrlbox, ctrlbox.recording, sys; print('rerun' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_a_viewer_group_left_with_only_a_zombie_counts_as_ended():
+    """replay stops its viewer's process group and waits until nothing in it runs. A child the
+    viewer left (its browser launcher) stays a zombie where nothing reaps orphans (a container's
+    PID 1): it must not count, or every Ctrl-C of ``replay --web`` waited out SIGTERM's grace
+    and SIGKILL's (15 s; over the web viewer test's 20 s on a loaded machine)."""
+    import subprocess
+    import sys
+    import time
+
+    from ctrlbox.recording.reader import _group_alive
+
+    child = subprocess.Popen([sys.executable, "-c", "pass"], process_group=0)
+    try:
+        deadline = time.monotonic() + 30
+        state = b""
+        while time.monotonic() < deadline and state != b"Z":  # not reaped: a zombie
+            with open(f"/proc/{child.pid}/stat", "rb") as f:
+                state = f.read().rsplit(b")", 1)[1].split()[0]
+            time.sleep(0.05)
+        assert state == b"Z"
+        assert not _group_alive(child.pid)
+    finally:
+        child.wait()
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"], process_group=0)
+    try:
+        assert _group_alive(live.pid)
+    finally:
+        live.kill()
+        live.wait()
