@@ -440,15 +440,20 @@ def _registered_commands() -> set[str]:
     return names | {g.name for g in app.registered_groups if g.name}
 
 
-def _traceback_on_sigusr1() -> None:
-    """``kill -USR1 PID`` prints where every thread of a hung command is, on stderr.
+def _signals() -> None:
+    """Ctrl-C (SIGINT) ends every command, and ``kill -USR1 PID`` prints where every thread of
+    a hung command is, on stderr.
 
-    faulthandler writes from the signal handler itself, so this works while the main thread is
+    SIGINT gets Python's handler even where the parent left it ignored: a process started in the
+    background of a non-interactive shell (a CI script, ``cmd &`` in a script) inherits SIGINT
+    ignored, and Python then installs none, so ``replay --web`` served on after ``kill -INT``.
+    faulthandler writes from the signal handler itself, so SIGUSR1 works while the main thread is
     blocked inside a C or Rust call (a Rerun reader, a solver) that never returns to Python.
     """
     import faulthandler
     import signal
 
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     if hasattr(signal, "SIGUSR1"):  # not on Windows
         faulthandler.register(signal.SIGUSR1, all_threads=True)
 
@@ -465,7 +470,7 @@ def main() -> None:
     except ImportError:  # pragma: no cover - an older typer on click itself
         from click import exceptions as click
 
-    _traceback_on_sigusr1()
+    _signals()
     add_plugin_commands(sys.argv[1:])
     try:
         status = app(standalone_mode=False)

@@ -49,7 +49,7 @@ def _url(proc: subprocess.Popen, timeout: float = 120) -> str:
 
 def _where(proc: subprocess.Popen) -> str:
     """What a silent replay is doing: its process group (ps) and its threads' stacks (SIGUSR1,
-    ctrlbox.cli._traceback_on_sigusr1), for the failure message."""
+    ctrlbox.cli._signals), for the failure message."""
     if proc.poll() is not None:
         return ""
     group = subprocess.run(
@@ -130,12 +130,13 @@ def shows_a_recording(image: np.ndarray | None) -> bool:
 
 
 def web_replay(rrd, **env: str) -> subprocess.Popen:
-    """``ctrlbox replay RRD --web`` in a session of its own, without a display. NO_COLOR: Rerun's
-    log lines without escape codes, so the URL is plain to find; BROWSER=true: Rerun's attempt to
-    open a browser does nothing."""
+    """``ctrlbox replay RRD --web`` in a session of its own, without a display, and with SIGINT
+    ignored, as a CI script's background job starts it (Ctrl-C must end it still: replay used to
+    serve on until SIGKILL there). NO_COLOR: Rerun's log lines without escape codes, so the URL is
+    plain to find; BROWSER=true: Rerun's attempt to open a browser does nothing."""
     base = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     return subprocess.Popen(
-        ctrlbox_command("replay", str(rrd), "--web"),
+        ["sh", "-c", 'trap "" INT; exec "$@"', "sh", *ctrlbox_command("replay", str(rrd), "--web")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
         env={**base, "NO_COLOR": "1", "BROWSER": "true", **env},
     )  # fmt: skip

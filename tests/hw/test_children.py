@@ -114,7 +114,7 @@ def test_no_child_runs_python_between_fork_and_exec():
 
 def test_sigusr1_prints_where_every_thread_of_a_command_is_and_it_goes_on(tmp_path):
     """`kill -USR1` to a hung command shows its threads' stacks on stderr and does not end it
-    (how a test diagnoses a command that prints nothing; ctrlbox.cli._traceback_on_sigusr1)."""
+    (how a test diagnoses a command that prints nothing; ctrlbox.cli._signals)."""
     rig = Rig(tmp_path)  # `ctrlbox emulate`: serves until it is signalled
     try:
         os.kill(rig.proc.pid, signal.SIGUSR1)

@@ -365,6 +365,8 @@ def test_a_device_of_another_protocol_version_is_refused_in_one_line(emulator, m
 def test_the_termination_box_is_checked_once_a_step(emulator, monkeypatch):
     """The task's box is the loop's termination test; the hw target checked it again on every
     state it filtered (and stopped the whole run where the loop would end the episode)."""
+    import dataclasses
+
     import numpy as np
 
     import ctrlbox.hw.target as hw_target
@@ -380,8 +382,9 @@ def test_the_termination_box_is_checked_once_a_step(emulator, monkeypatch):
         calls.append(1)
         return out_of_bounds(x)
 
-    for module in (loop, hw_target):  # wherever the check is imported
-        monkeypatch.setattr(module, "out_of_bounds", counted, raising=False)
+    # The task's own test (what the loop calls), and the hw target's copy where it has one.
+    task = dataclasses.replace(get_task("stabilize"), terminated=counted)
+    monkeypatch.setattr(hw_target, "out_of_bounds", counted, raising=False)
 
     class Zero:
         def reset(self, n):
@@ -395,7 +398,7 @@ def test_the_termination_box_is_checked_once_a_step(emulator, monkeypatch):
         FurutaModel(), 1 / 250, TargetConfig(port=str(emulator.link_path), options=options)
     )
     try:
-        result = loop.run(target, Zero(), get_task("stabilize"), loop.LoopConfig(horizon=50))
+        result = loop.run(target, Zero(), task, loop.LoopConfig(horizon=50))
     finally:
         target.close()
     assert result.stop_reason is None and len(result.episodes[0].rewards) == 50
