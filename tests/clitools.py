@@ -22,3 +22,33 @@ def ctrlbox(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
     return subprocess.run(
         ctrlbox_command(*args), capture_output=True, text=True, timeout=timeout, env=env_wide()
     )
+
+
+def read_until(proc: subprocess.Popen, pattern: str, timeout: float) -> tuple[str | None, str]:
+    """Read ``proc``'s stderr until the regular expression ``pattern`` matches what came: (the
+    match's first group, or the whole match, or None at the deadline or at end of file; all
+    that was read).
+
+    The pipe is read as bytes (``os.read``), not by lines: a ``readline`` after ``select`` leaves
+    the lines that came in the same chunk in the file object's buffer, where ``select`` cannot see
+    them (a web viewer's URL line, written right after another, was lost that way).
+    """
+    import re
+    import select
+    import time
+
+    seen = ""
+    fd = proc.stderr.fileno()
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if select.select([fd], [], [], 0.5)[0]:
+            chunk = os.read(fd, 65536).decode(errors="replace")
+            seen += chunk
+            found = re.search(pattern, seen)
+            if found:
+                return (found.group(1) if found.groups() else found.group(0)), seen
+            if not chunk:  # end of file
+                break
+        elif proc.poll() is not None:
+            break
+    return None, seen

@@ -21,33 +21,17 @@ import urllib.request
 import numpy as np
 import pytest
 import viewer_deps
-from clitools import ctrlbox, ctrlbox_command
+from clitools import ctrlbox, ctrlbox_command, read_until
 
 CHROMIUM = viewer_deps.chromium_binary()
 
 
 def _url(proc: subprocess.Popen, timeout: float = 120) -> str:
-    """The web viewer's URL, from Rerun's log line "Hosting a web-viewer at ... connect at URL".
-
-    The pipe is read as bytes (os.read), not by lines: a ``readline`` after ``select`` leaves the
-    lines that came in the same chunk in the file object's buffer, where ``select`` cannot see
-    them, and the URL line, written right after the gRPC one, was lost that way on a busy machine.
-    """
-    seen = ""
+    """The web viewer's URL, from Rerun's log line "Hosting a web-viewer at ... connect at URL"."""
     started = time.monotonic()
-    deadline = started + timeout
-    fd = proc.stderr.fileno()
-    while time.monotonic() < deadline:
-        if select.select([fd], [], [], 0.5)[0]:
-            chunk = os.read(fd, 65536).decode(errors="replace")
-            seen += chunk
-            found = re.search(r"connect at (http://127\.0\.0\.1:\d+\S*)", seen)
-            if found:
-                return found.group(1)
-            if not chunk:  # end of file: replay is gone
-                break
-        if proc.poll() is not None:
-            break
+    url, seen = read_until(proc, r"connect at (http://127\.0\.0\.1:\d+\S*)", timeout)
+    if url:
+        return url
     waited = time.monotonic() - started
     raise AssertionError(
         f"no web viewer URL after {waited:.1f} s, replay's status {proc.poll()}: {seen}"

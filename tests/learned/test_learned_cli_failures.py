@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import select
 import signal
 import stat
 import subprocess
@@ -16,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from clitools import ctrlbox, ctrlbox_command, env_wide
+from clitools import ctrlbox, ctrlbox_command, env_wide, read_until
 
 TINY_BC = ["--model-option", "hidden=16", "--model-option", "n_layer=1", "--model-option", "K=4"]
 QUICK = ["--epochs", "1", "--steps-per-epoch", "20", "--eval-episodes", "2"]
@@ -106,15 +105,10 @@ def test_resume_of_another_model_or_dataset_is_refused(trained, dataset, tmp_pat
 
 
 def _wait_for(proc: subprocess.Popen, text: str, timeout: float) -> str:
-    seen = ""
-    deadline = time.monotonic() + timeout
-    while text not in seen and time.monotonic() < deadline:
-        if select.select([proc.stderr], [], [], 0.5)[0]:
-            line = proc.stderr.readline()
-            if not line:
-                break
-            seen += line
-    assert text in seen, seen
+    import re
+
+    found, seen = read_until(proc, re.escape(text), timeout)
+    assert found, seen
     return seen
 
 
