@@ -117,3 +117,27 @@ class Child:
 def exit_status(returncode: int) -> int:
     """A child's status as a shell gives it: 128 + N for a child ended by signal N."""
     return 128 - returncode if returncode < 0 else returncode
+
+
+def live_processes() -> dict[int, tuple[int, int, str]]:
+    """Every running process, from /proc: pid -> (parent pid, process group, start time).
+
+    Zombies (and dead tasks) are left out: a zombie runs nothing, and where nothing reaps
+    orphans (a container's PID 1) one can stay for good. Empty where there is no /proc.
+    """
+    out: dict[int, tuple[int, int, str]] = {}
+    try:
+        names = os.listdir("/proc")
+    except OSError:
+        return out
+    for name in names:
+        if not name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{name}/stat", "rb") as f:
+                fields = f.read().rsplit(b")", 1)[1].split()  # state, ppid, pgrp, ...
+        except (OSError, IndexError):
+            continue  # gone meanwhile
+        if fields[0] not in (b"Z", b"X"):
+            out[int(name)] = (int(fields[1]), int(fields[2]), fields[19].decode())
+    return out

@@ -434,22 +434,12 @@ def _group_alive(pgid: int) -> bool:
     """Whether a process of group ``pgid`` still runs. A zombie does not count: a child the
     viewer left (its browser launcher) stays one where nothing reaps orphans (PID 1 of a
     container), and the group would look alive until SIGKILL and its grace ran out."""
+    from ctrlbox.children import live_processes
+
     try:
         os.killpg(pgid, 0)
     except (ProcessLookupError, PermissionError):
         return False
-    try:
-        entries = os.listdir("/proc")
-    except OSError:  # no /proc: the signal's answer is all there is
+    if not os.path.isdir("/proc"):  # no /proc: the signal's answer is all there is
         return True
-    for entry in entries:
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat", "rb") as f:
-                fields = f.read().rsplit(b")", 1)[1].split()
-        except (OSError, IndexError):
-            continue  # gone meanwhile
-        if int(fields[2]) == pgid and fields[0] != b"Z":  # state, ppid, pgrp, ...
-            return True
-    return False
+    return any(group == pgid for _, group, _ in live_processes().values())
