@@ -37,8 +37,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-MODELS = ("dt", "dlstm", "bc")
-COMPATS = ("paper", "release")
+from ctrlbox.learned.train import COMPATS, KINDS
+
+MODELS = KINDS  # the models a grid entry may name (TrainConfig's choices)
 BUDGET_KEYS = {
     "epochs": int,
     "steps_per_epoch": int,

@@ -10,6 +10,7 @@ from typing import Annotated
 
 import typer
 
+from ctrlbox import values
 from ctrlbox.cli_output import (
     TaskName,
     check_number,
@@ -169,9 +170,12 @@ def run(
     from ctrlbox.tasks.furuta import start_region
 
     # Every number checked where it is parsed (typer's ranges let NaN and infinity through).
-    check_number(handover_angle, "--handover-angle", 0.0, 180.0, low_open=True)
-    check_number(sensor_noise, "--sensor-noise", 0.0, 1e6)
-    check_number(sensor_latency, "--sensor-latency", 0, 1000)  # a delay line of that many states
+    angle_rule = values.rule_of(HandoverOptions, "handover_angle")
+    check_number(handover_angle, "--handover-angle", rule=angle_rule)
+    check_number(sensor_noise, "--sensor-noise", rule=values.rule_of(SensorModel, "noise_counts"))
+    check_number(
+        sensor_latency, "--sensor-latency", rule=values.rule_of(SensorModel, "latency_steps")
+    )
     check_number(duration, "--duration", 0.0, low_open=True)
     check_number(takeover_after, "--takeover-after", 0.0)
     check_number(target_return, "--target-return")

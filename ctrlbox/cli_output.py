@@ -15,6 +15,7 @@ from typing import NoReturn
 import typer
 from rich.console import Console
 
+from ctrlbox import values
 from ctrlbox.tasks import TASKS
 
 
@@ -55,24 +56,15 @@ def check_number(
     high: float | None = None,
     *,
     low_open: bool = False,
+    rule: values.Rule | None = None,
 ) -> None:
-    """Fail (exit 2) unless ``value`` is None or a finite number in ``[low, high]`` (``(low,
-    high]`` with ``low_open``): typer's ranges let NaN and infinity through."""
-    if value is None:
-        return
-    if not math.isfinite(value):
-        fail(f"{flag} must be a finite number, got {value}")
-    if high is None:
-        rule, bad = (
-            f"{'>' if low_open else '>='} {low:g}",
-            low is not None and (value <= low if low_open else value < low),
-        )
-    else:
-        lo = "-inf" if low is None else f"{low:g}"
-        rule = f"in {'(' if low_open else '['}{lo}, {high:g}]"
-        bad = value > high or (low is not None and (value <= low if low_open else value < low))
-    if bad:
-        fail(f"{flag} must be {rule}, got {value:g}")
+    """Fail (exit 2) unless ``value`` is None or keeps ``rule`` (an option record's field's:
+    :func:`ctrlbox.values.rule_of`) or else the bounds given: finite, in ``[low, high]`` (``(low,
+    high]`` with ``low_open``). Typer's ranges let NaN and infinity through."""
+    try:
+        values.check(value, flag, rule, low=low, high=high, low_open=low_open)
+    except values.BadValueError as exc:
+        fail(str(exc))
 
 
 def parse_kv(items: list[str] | None, flag: str) -> dict[str, str]:

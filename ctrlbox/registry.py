@@ -64,14 +64,14 @@ def make_controller(name: str, ctx: ControlContext, **options: Any) -> Controlle
     go to the supervisor: handover_angle, hysteresis, max_rate).
     """
     if "+" in name:
-        from ctrlbox.controllers.base import parse_options
+        from ctrlbox import values
         from ctrlbox.controllers.handover import HandoverOptions, HandoverSupervisor
 
         swing, _, stab = name.partition("+")
         return HandoverSupervisor(
             make_controller(swing, ctx),
             make_controller(stab, ctx),
-            parse_options(HandoverOptions, options, name),
+            values.parse(HandoverOptions, options, name, error=ControllerError),
         )
     return controller_class(name)(ctx, **options)
 

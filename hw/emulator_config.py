@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
+
+from ctrlbox import values
 
 INITIAL_STATES = ("hanging", "upright")
 # The emulator runs beside the host on one machine: a loaded machine (trainings in the
@@ -17,7 +18,7 @@ DEFAULT_WATCHDOG_MS = 250
 
 
 @dataclass
-class EmulatorConfig:
+class EmulatorConfig(values.Checked):
     """What the emulated rig is and which faults it injects.
 
     Parameters
@@ -39,43 +40,20 @@ class EmulatorConfig:
     backlog_s : unread output older than this is flushed, s (see the module docstring).
     """
 
-    rate_hz: float = 250.0
-    drop: float = 0.0
-    corrupt: float = 0.0
-    delay_ms: float = 0.0
-    disconnect_after: float | None = None
-    watchdog_ms: int = DEFAULT_WATCHDOG_MS
-    initial: str = "hanging"
+    rate_hz: float = values.field(250.0, 0.0, 10_000.0, low_open=True, unit="Hz")
+    drop: float = values.field(0.0, 0.0, 1.0)
+    corrupt: float = values.field(0.0, 0.0, 1.0)
+    delay_ms: float = values.field(0.0, 0.0, unit="ms")
+    disconnect_after: float | None = values.field(None, 0.0, low_open=True, unit="s")
+    watchdog_ms: int = values.field(DEFAULT_WATCHDOG_MS, 1, 65535, unit="ms")
+    initial: str = values.field("hanging", choices=INITIAL_STATES)
     alpha_offset: float = 0.0
-    voltage_limit: float = 5.0
-    counts_per_rev: int = 2048
+    voltage_limit: float = values.field(5.0, 0.0, low_open=True, unit="V")
+    counts_per_rev: int = values.field(2048, 1, 65535)
     seed: int | None = None
     params: str = "paper"
     backend: str = "auto"
-    backlog_s: float = 0.25
-
-    def __post_init__(self) -> None:
-        after = self.disconnect_after
-        rules = {  # field: (valid, what it must be); written so that NaN fails too
-            "rate_hz": (0 < self.rate_hz <= 10_000, "in (0, 10000] Hz"),
-            "drop": (0 <= self.drop <= 1, "a probability in [0, 1]"),
-            "corrupt": (0 <= self.corrupt <= 1, "a probability in [0, 1]"),
-            "delay_ms": (0 <= self.delay_ms < math.inf, ">= 0 ms"),
-            "disconnect_after": (after is None or 0 < after < math.inf, "> 0 s or None"),
-            "watchdog_ms": (1 <= self.watchdog_ms <= 65535, "in [1, 65535] ms"),
-            "initial": (self.initial in INITIAL_STATES, f"one of {', '.join(INITIAL_STATES)}"),
-            "alpha_offset": (math.isfinite(self.alpha_offset), "a finite angle in rad"),
-            "voltage_limit": (0 < self.voltage_limit < math.inf, "> 0 V"),
-            "counts_per_rev": (1 <= self.counts_per_rev <= 65535, "in [1, 65535]"),
-            "backlog_s": (self.backlog_s > 0, "> 0 s"),
-        }
-        problems = [
-            f"{name} must be {rule}, got {getattr(self, name)!r}"
-            for name, (valid, rule) in rules.items()
-            if not valid
-        ]
-        if problems:
-            raise ValueError("; ".join(problems))
+    backlog_s: float = values.field(0.25, 0.0, low_open=True, unit="s")
 
 
 @dataclass

@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from ctrlbox.controllers.base import ControllerError, bounded, parse_options
+from ctrlbox import values
 from ctrlbox.estimators import KalmanRateEstimator, quantization_std
 from ctrlbox.hw.link import DEVICE_SYSTEM_ID, PROTOCOL_VERSION, Link, heartbeat
 from ctrlbox.model import FurutaModel
@@ -70,7 +70,7 @@ def stale_limit(periods: int, dt: float, watchdog_ms: float) -> int:
 
 
 @dataclass(frozen=True)
-class HwOptions:
+class HwOptions(values.Checked):
     """Options of the ``hw`` target: ``ctrlbox run --target hw --target-option KEY=VALUE``.
 
     tlog : write every message in and out to this ``.tlog``; ``auto`` (the default):
@@ -93,13 +93,13 @@ class HwOptions:
     """
 
     tlog: str = "auto"
-    zero: str = bounded("rest", choices=("rest", "device"))
-    arm_limit: float = bounded(1.8, 0.0, math.pi, low_open=True)
-    stale_periods: int = bounded(DEFAULT_STALE_PERIODS, 1, 1000)
-    handshake_timeout: float = bounded(3.0, 0.0, 600.0, low_open=True)
-    rest_seconds: float = bounded(0.5, 0.0, 60.0, low_open=True)
-    rest_timeout: float = bounded(10.0, 0.0, 3600.0, low_open=True)
-    priority: int = bounded(0, 0, 99)
+    zero: str = values.field("rest", choices=("rest", "device"))
+    arm_limit: float = values.field(1.8, 0.0, math.pi, low_open=True)
+    stale_periods: int = values.field(DEFAULT_STALE_PERIODS, 1, 1000)
+    handshake_timeout: float = values.field(3.0, 0.0, 600.0, low_open=True)
+    rest_seconds: float = values.field(0.5, 0.0, 60.0, low_open=True)
+    rest_timeout: float = values.field(10.0, 0.0, 3600.0, low_open=True)
+    priority: int = values.field(0, 0, 99)
 
 
 @dataclass
@@ -129,10 +129,8 @@ class HwTarget:
                 "the hw target needs a serial port: --port /dev/ttyACM0 (or the "
                 "link path of `ctrlbox emulate`)"
             )
-        try:
-            self.options = parse_options(HwOptions, config.options, self.name, what="target")
-        except ControllerError as exc:  # a ValueError: the CLI's "bad input" path, exit 2
-            raise ValueError(str(exc)) from None
+        # A values.BadValueError is a ValueError: the CLI's "bad input" path, exit 2.
+        self.options = values.parse(HwOptions, config.options, self.name, what="target")
         tlog = self.options.tlog
         if tlog == "auto":
             tlog = time.strftime("ctrlbox-%Y%m%d-%H%M%S.tlog")

@@ -40,14 +40,14 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from ctrlbox import values
 from ctrlbox.controllers.base import (
-    BOOL_WORDS,
     ControlContext,
     ControllerBase,
     ControllerError,
-    bounded,
 )
 from ctrlbox.learned.controller_stream import StreamingStep
+from ctrlbox.learned.train import PRECISIONS
 from ctrlbox.tasks import get_task
 from ctrlbox.tasks.furuta import observation as furuta_observation
 
@@ -56,7 +56,7 @@ TIMED_STEPS = 30  # then timed, for fit_period's p99 (a window DLSTM: ~2 ms each
 
 
 @dataclass(frozen=True)
-class LearnedOptions:
+class LearnedOptions(values.Checked):
     """Options of the learned controllers.
 
     checkpoint : folder written by ``ctrlbox train``, or ``pretrained:NAME`` (``ctrlbox
@@ -94,20 +94,21 @@ class LearnedOptions:
 
     checkpoint: str = ""
     target_return: float = 0.0
-    runtime: str = "torch"
+    runtime: str = values.field("torch", choices=("torch", "onnx"))
     onnx_path: str = ""
-    threads: int = bounded(1, 0, 1024)
+    threads: int = values.field(1, 0, 1024)
     zero_action_inputs: bool = False
     streaming: bool | None = None  # None (auto): streaming for a correct DLSTM, else the window
-    precision: str = bounded("fp32", choices=("fp32", "bf16"))
+    precision: str = values.field("fp32", choices=PRECISIONS)
 
     def __post_init__(self) -> None:
         value = self.streaming
         if isinstance(value, str):  # -o streaming=true|false|auto
-            words = {**BOOL_WORDS, "auto": None}
+            words = {**values.BOOL_WORDS, "auto": None}
             if value.lower() not in words:
                 raise ValueError(f"streaming must be true, false or auto, got {value!r}")
             object.__setattr__(self, "streaming", words[value.lower()])
+        super().__post_init__()
 
 
 class LearnedController(StreamingStep, ControllerBase):
@@ -127,8 +128,6 @@ class LearnedController(StreamingStep, ControllerBase):
 
         opts: LearnedOptions = self.options
         checkpoint = self._checkpoint_folder(opts.checkpoint, ctx.task)
-        if opts.runtime not in ("torch", "onnx"):
-            raise ControllerError(f"runtime must be torch or onnx, got {opts.runtime!r}")
         try:
             task = get_task(ctx.task or checkpoint_info(checkpoint)["meta"]["task"])
             model, config, meta = load_checkpoint(

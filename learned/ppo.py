@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from ctrlbox import values
 from ctrlbox.cli_output import progress_bar
 from ctrlbox.learned.collect import rollout
 from ctrlbox.results import EpisodeResult
@@ -71,34 +72,38 @@ def collect_ppo_expert(
 
 # ---------------------------------------------------------------------- PPO
 @dataclass(frozen=True)
-class PPOConfig:
+class PPOConfig(values.Checked):
     """PPO settings: stable-baselines3's defaults (the paper publishes none), ``n_envs`` envs.
 
     The rollout per update is ``n_steps × n_envs`` transitions; a budget is rounded up to whole
     rollouts, so the replay dataset holds ``model.num_timesteps`` ≥ ``total_timesteps`` steps.
     """
 
-    n_envs: int = 4
-    learning_rate: float = 3e-4
-    n_steps: int = 2048
-    batch_size: int = 64
-    n_epochs: int = 10
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_range: float = 0.2
-    ent_coef: float = 0.0
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    net_arch: tuple[int, ...] = (64, 64)
-    activation: str = "tanh"
-    log_std_init: float = 0.0
-    reward_scale: float = 1.0  # PPO learns from reward × this; the data keep the true reward
-    threads: int = 1  # torch CPU threads; 0 leaves torch's setting (two spin against a busy core)
+    n_envs: int = values.field(4, 1, 1024)
+    learning_rate: float = values.field(3e-4, 0.0, 1.0, low_open=True)
+    n_steps: int = values.field(2048, 1, 10_000_000)
+    batch_size: int = values.field(64, 1, 10_000_000)
+    n_epochs: int = values.field(10, 1, 10_000)
+    gamma: float = values.field(0.99, 0.0, 1.0)
+    gae_lambda: float = values.field(0.95, 0.0, 1.0)
+    clip_range: float = values.field(0.2, 0.0, 10.0, low_open=True)
+    ent_coef: float = values.field(0.0, 0.0)
+    vf_coef: float = values.field(0.5, 0.0)
+    max_grad_norm: float = values.field(0.5, 0.0, low_open=True)
+    net_arch: tuple[int, ...] = values.field((64, 64), 1, 65536)
+    activation: str = values.field("tanh", choices=("tanh", "relu"))
+    log_std_init: float = values.field(0.0, -20.0, 20.0)
+    # PPO learns from reward × this; the data keep the true reward
+    reward_scale: float = values.field(1.0, 0.0, low_open=True)
+    # torch CPU threads; 0 leaves torch's setting (two spin against a busy core)
+    threads: int = values.field(1, 0, 1024)
     use_sde: bool = False  # generalized state-dependent exploration (gSDE)
-    sde_sample_freq: int = -1  # with use_sde: steps between noise matrices (-1: each rollout)
+    # with use_sde: steps between noise matrices (-1: each rollout)
+    sde_sample_freq: int = values.field(-1, -1)
     extra: dict[str, Any] = field(default_factory=dict)  # further PPO(...) keywords
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         # net_arch may arrive as floats from a command line ("64,64").
         object.__setattr__(self, "net_arch", tuple(int(n) for n in self.net_arch))
 
@@ -128,10 +133,11 @@ def ppo_config_for(task: Task | str, options: dict[str, Any] | None = None) -> P
     """``task``'s PPO settings (:data:`PPO_PRESETS`, else SB3's defaults) with ``options`` over
     them: fields of :class:`PPOConfig`, as values or command-line strings. Unknown fields raise
     :class:`ctrlbox.controllers.ControllerError` listing the valid ones."""
-    from ctrlbox.controllers.base import parse_options
+    from ctrlbox.controllers.base import ControllerError
 
     options = dict(options or {})
-    parsed = parse_options(PPOConfig, options, "ppo")  # converts strings, refuses unknown keys
+    # converts strings, refuses unknown keys and values out of their fields' ranges
+    parsed = values.parse(PPOConfig, options, "ppo", error=ControllerError)
     given = {key: getattr(parsed, key) for key in options}
     return PPOConfig(**{**PPO_PRESETS.get(get_task(task).name, {}), **given})
 

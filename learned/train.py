@@ -19,11 +19,16 @@ from typing import Any
 
 import numpy as np
 
+from ctrlbox import values
 from ctrlbox.atomic import write_json
 from ctrlbox.doctor import BF16_FLAGS
 
 PAPER_BATCH = {"dt": 64, "dlstm": 64, "bc": 128}
+# The choices of a training run's fields (TrainConfig), used by the grid and the report too.
+KINDS = ("dt", "dlstm", "bc")  # the models (ctrlbox.learned.models)
+COMPATS = ("paper", "release")  # correct models, or the released code's two defects
 PRECISIONS = ("fp32", "bf16")
+DEVICES = ("auto", "cpu", "cuda")
 # The training precision where none is asked for (train, grid, report). bf16 because one cell per
 # model trained both ways returned the same (stabilize, 0.5 V data: DT 5.9879 vs 5.9879, DLSTM
 # 5.9856 vs 5.9856, BC 5.9855 vs 5.9855) in 1.7-1.9x less CPU time; the pairs are in
@@ -34,30 +39,31 @@ LOSS_BLOCK = 100  # steps a point of a learning curve's loss trace averages
 
 
 @dataclass
-class TrainConfig:
+class TrainConfig(values.Checked):
     """What ``ctrlbox train`` runs; defaults are the paper's (docs/architecture.md)."""
 
-    model: str
-    dataset: str
-    out: str
-    epochs: int = 2
-    steps_per_epoch: int = 3000
-    batch_size: int = 0  # 0: the paper's (64, BC 128)
-    lr: float = 3e-5
-    weight_decay: float = 1e-4
-    warmup_steps: int = 10_000
-    grad_clip: float = 0.25
-    seed: int = 0
-    device: str = "auto"
-    compat: str = "paper"
-    eval_episodes: int = 30
-    target_return: float = 0.0  # 0: the best return in the dataset
-    return_scale: float = 0.0  # returns-to-go are divided by it; 0: the task's (Furuta 1, gym 100)
-    threads: int = (
-        1  # torch CPU threads; with 2 OpenMP threads on a 2-core machine small models crawl
-    )
+    model: str = values.field(choices=KINDS)
+    dataset: str = values.field()
+    out: str = values.field()
+    epochs: int = values.field(2, 1, 1_000_000)
+    steps_per_epoch: int = values.field(3000, 1, 100_000_000)
+    batch_size: int = values.field(0, 0, 1_000_000)  # 0: the paper's (64, BC 128)
+    lr: float = values.field(3e-5, 0.0, 1.0, low_open=True)
+    weight_decay: float = values.field(1e-4, 0.0, 1.0)
+    warmup_steps: int = values.field(10_000, 0, 100_000_000)
+    grad_clip: float = values.field(0.25, 0.0, low_open=True)
+    seed: int = values.field(0, 0, 2**32 - 1)
+    device: str = values.field("auto", choices=DEVICES)
+    compat: str = values.field("paper", choices=COMPATS)
+    eval_episodes: int = values.field(30, 1, 100_000)
+    target_return: float = values.field(0.0, 0.0)  # 0: the best return in the dataset
+    # returns-to-go are divided by it; 0: the task's (Furuta 1, gym 100)
+    return_scale: float = values.field(0.0, 0.0)
+    # torch CPU threads; with 2 OpenMP threads on a 2-core machine small models crawl
+    threads: int = values.field(1, 0, 1024)
     model_options: dict[str, Any] = field(default_factory=dict)
-    precision: str = DEFAULT_PRECISION  # fp32, or bf16 (autocast; AVX-512 bf16 / AMX, or CUDA)
+    # fp32, or bf16 (autocast; AVX-512 bf16 / AMX, or CUDA)
+    precision: str = values.field(DEFAULT_PRECISION, choices=PRECISIONS)
 
 
 def resolve_device(name: str) -> str:

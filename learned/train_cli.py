@@ -2,8 +2,9 @@
 
 ``train``'s options are generated from :class:`ctrlbox.learned.train.TrainConfig`: each field is
 an option with the field's default, so a field added there appears here by itself, with its
-trailing comment as help unless :data:`HELP` says more. :data:`RULES` adds the ranges and choices
-that are checked, with every other check, before the first training step.
+trailing comment as help unless :data:`HELP` says more. Each field's range or choices are
+on the field (:mod:`ctrlbox.values`) and are checked, with every other check, before the first
+training step.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from typing import Annotated, Any
 
 import typer
 
+from ctrlbox import values
 from ctrlbox.cli_output import err_console, fail
 
 # Help beyond a field's comment in TrainConfig (the comment is used for the others).
@@ -52,26 +54,6 @@ HELP = {
 
 # Off a terminal (a log), a progress line at most this often, and at each 10 % of the run.
 PROGRESS_EVERY_S = 10.0
-
-# (low, high, low_open) of numbers; a tuple of strings for choices. A number without a rule is
-# still checked for being finite.
-RULES: dict[str, tuple] = {
-    "epochs": (1, 1_000_000, False),
-    "steps_per_epoch": (1, 100_000_000, False),
-    "batch_size": (0, 1_000_000, False),
-    "lr": (0.0, 1.0, True),
-    "weight_decay": (0.0, 1.0, False),
-    "warmup_steps": (0, 100_000_000, False),
-    "grad_clip": (0.0, None, True),
-    "seed": (0, 2**32 - 1, False),
-    "eval_episodes": (1, 100_000, False),
-    "target_return": (0.0, None, False),
-    "return_scale": (0.0, None, False),
-    "precision": ("fp32", "bf16"),
-    "threads": (0, 1024, False),
-    "device": ("auto", "cpu", "cuda"),
-    "compat": ("paper", "release"),
-}
 
 
 def _training_bar(steps: int, steps_per_epoch: int) -> Any:
@@ -114,22 +96,15 @@ def _help(name: str) -> str:
 
 
 def _check(name: str, value: Any, flag: str) -> None:
-    rule = RULES.get(name)
-    if isinstance(value, bool) or not isinstance(value, int | float | str):
+    """``flag``'s value against its TrainConfig field's rule (ctrlbox.values)."""
+    from ctrlbox.learned.train import TrainConfig
+
+    try:
+        values.check(value, flag, values.rule_of(TrainConfig, name))
+    except KeyError:  # not a TrainConfig field
         return
-    if isinstance(value, str):
-        if rule and isinstance(rule[0], str) and value not in rule:
-            fail(f"unknown {flag} {value!r}; valid: {', '.join(rule)}")
-        return
-    if not math.isfinite(value):
-        fail(f"{flag} must be a finite number, got {value}")
-    if rule and not isinstance(rule[0], str):
-        low, high, low_open = rule
-        if (value <= low if low_open else value < low) or (high is not None and value > high):
-            bound = f"{'>' if low_open else '>='} {low:g}"
-            if high is not None:
-                bound = f"in {'(' if low_open else '['}{low:g}, {high:g}]"
-            fail(f"{flag} must be {bound}, got {value:g}")
+    except values.BadValueError as exc:
+        fail(str(exc))
 
 
 def _flag(name: str) -> str:
@@ -152,7 +127,10 @@ def _parse_model_options(items: list[str] | None) -> dict[str, Any]:
 
 def _parse_seeds(text: str) -> list[int]:
     """``--seeds 0,1,2``: distinct seeds in TrainConfig.seed's range, in the order given."""
-    low, high, _ = RULES["seed"]
+    from ctrlbox.learned.train import TrainConfig
+
+    rule = values.rule_of(TrainConfig, "seed")
+    low, high = int(rule.low), int(rule.high)
     seeds: list[int] = []
     for item in text.split(","):
         item = item.strip()
@@ -236,24 +214,24 @@ def _resume_hint(out: Path) -> str:
     return f"the checkpoint in {out} holds step {step} (the last finished epoch); continue: {again}"
 
 
-def _train(**values: Any) -> None:
+def _train(**given: Any) -> None:
     from ctrlbox.learned.checkpoint import CheckpointError
     from ctrlbox.learned.datasets import DatasetError, dataset_info
     from ctrlbox.learned.models import MODELS
     from ctrlbox.learned.train import TrainConfig, resolve_device, resolve_precision
     from ctrlbox.learned.train import train as run_training
 
-    resume = values.pop("resume")
-    seeds_text = values.pop("seeds")
+    resume = given.pop("resume")
+    seeds_text = given.pop("seeds")
     seeds = None if seeds_text is None else _parse_seeds(seeds_text)
-    values["model_options"] = _parse_model_options(values.pop("model_options"))
-    if values["model"] not in MODELS:
-        fail(f"unknown model {values['model']!r}; valid models: {', '.join(MODELS)}")
-    for name, value in values.items():
+    given["model_options"] = _parse_model_options(given.pop("model_options"))
+    if given["model"] not in MODELS:
+        fail(f"unknown model {given['model']!r}; valid models: {', '.join(MODELS)}")
+    for name, value in given.items():
         _check(name, value, _flag(name))
-    out = Path(values["out"])
-    values["out"] = str(out)
-    cfg = TrainConfig(**values)
+    out = Path(given["out"])
+    given["out"] = str(out)
+    cfg = TrainConfig(**given)
     try:
         device = resolve_device(cfg.device)
         task = dataset_info(cfg.dataset)["task"]

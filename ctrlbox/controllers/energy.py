@@ -7,11 +7,12 @@ from typing import ClassVar
 
 import numpy as np
 
-from ctrlbox.controllers.base import ControlContext, ControllerBase, ControllerError, as_batch
+from ctrlbox import values
+from ctrlbox.controllers.base import ControlContext, ControllerBase, as_batch
 
 
 @dataclass(frozen=True)
-class EnergyOptions:
+class EnergyOptions(values.Checked):
     """Options of :class:`EnergySwingUp`.
 
     Er : reference energy, J (the upright energy is Mp g Lp ≈ 0.030 J for the default rig).
@@ -19,9 +20,9 @@ class EnergyOptions:
     a_max : saturation of the commanded arm-tip acceleration, m/s².
     """
 
-    Er: float = 0.035
-    mu: float = 70.0
-    a_max: float = 7.0
+    Er: float = values.field(0.035, 0.0)
+    mu: float = values.field(70.0, 0.0)
+    a_max: float = values.field(7.0, 0.0, low_open=True)
 
 
 class EnergySwingUp(ControllerBase):
@@ -41,9 +42,6 @@ class EnergySwingUp(ControllerBase):
 
     def __init__(self, ctx: ControlContext, **options: object) -> None:
         super().__init__(ctx, **options)
-        opts: EnergyOptions = self.options
-        if opts.a_max <= 0 or opts.mu < 0 or opts.Er < 0:
-            raise ControllerError(f"energy needs a_max > 0, mu >= 0, Er >= 0; got {opts}")
         p = ctx.model.params
         self._gain = p.Rm / p.km * p.Mr * p.Lr
 

@@ -6,13 +6,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ctrlbox import values
 from ctrlbox.controllers.base import Controller, ControllerError, as_batch
 
 SWINGUP, STABILIZE = 0, 1
 
 
 @dataclass(frozen=True)
-class HandoverOptions:
+class HandoverOptions(values.Checked):
     """Options of :class:`HandoverSupervisor`.
 
     handover_angle : capture region, degrees from upright: the stabilizer takes over inside it.
@@ -21,18 +22,16 @@ class HandoverOptions:
         upright is not caught); ``inf`` disables the check.
     """
 
-    handover_angle: float = 20.0
-    hysteresis: float = 10.0
-    max_rate: float = float("inf")
+    handover_angle: float = values.field(20.0, 0.0, 180.0, low_open=True, high_open=True)
+    hysteresis: float = values.field(10.0, 0.0, 180.0, high_open=True)
+    max_rate: float = values.field(float("inf"), 0.0, float("inf"), low_open=True)
 
     def __post_init__(self) -> None:
-        if not 0 < self.handover_angle < 180:
+        values.validate(self)
+        if self.handover_angle + self.hysteresis >= 180:
             raise ControllerError(
-                f"handover angle must be in (0, 180) degrees, got {self.handover_angle}"
-            )
-        if self.hysteresis < 0 or self.handover_angle + self.hysteresis >= 180:
-            raise ControllerError(
-                f"hysteresis must be >= 0 and angle + hysteresis < 180, got {self.hysteresis}"
+                "handover angle + hysteresis must be < 180 degrees, got "
+                f"{self.handover_angle:g} + {self.hysteresis:g}"
             )
 
 

@@ -9,12 +9,12 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from ctrlbox import values
 from ctrlbox.controllers.base import ControlContext, ControllerBase, ControllerError
-from ctrlbox.controllers.pendulum import _batch
 
 
 @dataclass(frozen=True)
-class InvPendLQROptions:
+class InvPendLQROptions(values.Checked):
     """Options of :class:`InvPendLQR`.
 
     Q : diagonal of the state weight (x, φ, ẋ, φ̇), in 1/m², 1/rad², s²/m², s²/rad².
@@ -22,9 +22,9 @@ class InvPendLQROptions:
     fd_step : MuJoCo time step (s) of the finite-difference linearization (see the law).
     """
 
-    Q: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
-    R: float = 0.1
-    fd_step: float = 1e-5
+    Q: tuple[float, ...] = values.field((1.0, 1.0, 1.0, 1.0), 0.0, size=4)
+    R: float = values.field(0.1, 0.0, low_open=True)
+    fd_step: float = values.field(1e-5, 0.0, 0.01, low_open=True)
 
 
 class InvPendLQR(ControllerBase):
@@ -59,10 +59,6 @@ class InvPendLQR(ControllerBase):
             raise ControllerError(f"{self.name} runs on task {self.tasks[0]}, not on {ctx.task!r}")
         super().__init__(ctx, **options)
         opts: InvPendLQROptions = self.options
-        if len(opts.Q) != 4 or min(opts.Q) < 0:
-            raise ControllerError(f"invpend-lqr Q needs 4 non-negative values, got {opts.Q}")
-        if opts.R <= 0 or opts.fd_step <= 0:
-            raise ControllerError(f"invpend-lqr needs R > 0 and fd_step > 0, got {opts}")
         import control  # imports matplotlib: only pay for it when an LQR is designed
 
         self.Ad, self.Bd, self.dt = linearize_inverted_pendulum(opts.fd_step)
@@ -72,7 +68,7 @@ class InvPendLQR(ControllerBase):
         self.closed_loop_poles = np.asarray(poles)
 
     def __call__(self, x: np.ndarray, reward: np.ndarray | None = None) -> np.ndarray:
-        return -(_batch(x, 4, self.name) @ self.K)
+        return -(values.as_rows(x, 4, f"{self.name}'s observation", ControllerError) @ self.K)
 
 
 def linearize_inverted_pendulum(fd_step: float = 1e-5) -> tuple[np.ndarray, np.ndarray, float]:

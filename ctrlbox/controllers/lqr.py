@@ -7,12 +7,12 @@ from typing import ClassVar
 
 import numpy as np
 
+from ctrlbox import values
 from ctrlbox.controllers.base import (
     ControlContext,
     ControllerBase,
     ControllerError,
     as_batch,
-    bounded,
     upright_error,
 )
 
@@ -81,7 +81,7 @@ def lqr_gain(
 
 
 @dataclass(frozen=True)
-class LQROptions:
+class LQROptions(values.Checked):
     """Options of :class:`LQRController`.
 
     Q : diagonal of the state weight (θ, α, θ̇, α̇), in 1/rad² and s²/rad², each >= 0.
@@ -90,8 +90,8 @@ class LQROptions:
         period; otherwise continuous-time ``lqr``.
     """
 
-    Q: tuple[float, ...] = bounded((5.0, 1.0, 0.1, 0.1), 0.0)
-    R: float = bounded(1.0, 0.0, low_open=True)
+    Q: tuple[float, ...] = values.field((5.0, 1.0, 0.1, 0.1), 0.0, size=4)
+    R: float = values.field(1.0, 0.0, low_open=True)
     discrete: bool = True
 
 
@@ -123,8 +123,6 @@ class LQRController(ControllerBase):
     def __init__(self, ctx: ControlContext, **options: object) -> None:
         super().__init__(ctx, **options)
         opts: LQROptions = self.options
-        if len(opts.Q) != 4:
-            raise ControllerError(f"lqr Q needs 4 non-negative values, got {opts.Q}")
         A, B = ctx.model.linearize(ctx.model.upright, 0.0)
         K, self.S, self.poles = lqr_gain(
             A, B, np.diag(opts.Q), np.array([[opts.R]]), ctx.dt if opts.discrete else None

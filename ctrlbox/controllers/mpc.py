@@ -29,12 +29,12 @@ from typing import Any, ClassVar
 import casadi as ca
 import numpy as np
 
+from ctrlbox import values
 from ctrlbox.controllers.base import (
     ControlContext,
     ControllerBase,
     ControllerError,
     as_batch,
-    bounded,
 )
 from ctrlbox.controllers.lqr import LQRController, lqr_gain
 from ctrlbox.model.furuta import Buffered, furuta_xdot
@@ -54,7 +54,7 @@ QP_TOL = 1e-7  # the QP solvers' tolerances (a Newton-type step's residuals: ple
 
 
 @dataclass(frozen=True)
-class MPCOptions:
+class MPCOptions(values.Checked):
     """Options of :class:`MPCController`.
 
     horizon : shooting intervals, >= 1 (the plan covers ``horizon · dt`` seconds).
@@ -78,21 +78,21 @@ class MPCOptions:
         command, and 0 V elsewhere.
     """
 
-    horizon: int = bounded(50, 1, 1000)
-    dt: float = bounded(0.02, 0.0, 1.0, low_open=True)
-    solver: str = bounded("rti", choices=("rti", "ipopt"))
-    qp: str = bounded("hpipm", choices=QP_SOLVERS)
-    Q: tuple[float, ...] = bounded((0.1, 1.0, 0.02, 0.005), 0.0)
-    R: float = bounded(0.003, 0.0, low_open=True)
-    arm_limit: float = bounded(0.9, 0.0, low_open=True)
-    arm_penalty: float = bounded(10.0, 0.0)
-    substeps: int = bounded(1, 1, 50)
-    max_iter: int = bounded(100, 1, 100000)
-    qp_iter: int = bounded(30, 1, 10000)
-    max_time: float = bounded(0.0, 0.0)
-    warmup_iter: int = bounded(10, 0, 1000)
+    horizon: int = values.field(50, 1, 1000)
+    dt: float = values.field(0.02, 0.0, 1.0, low_open=True)
+    solver: str = values.field("rti", choices=("rti", "ipopt"))
+    qp: str = values.field("hpipm", choices=QP_SOLVERS)
+    Q: tuple[float, ...] = values.field((0.1, 1.0, 0.02, 0.005), 0.0, size=4)
+    R: float = values.field(0.003, 0.0, low_open=True)
+    arm_limit: float = values.field(0.9, 0.0, low_open=True)
+    arm_penalty: float = values.field(10.0, 0.0)
+    substeps: int = values.field(1, 1, 50)
+    max_iter: int = values.field(100, 1, 100000)
+    qp_iter: int = values.field(30, 1, 10000)
+    max_time: float = values.field(0.0, 0.0)
+    warmup_iter: int = values.field(10, 0, 1000)
     codegen: bool = False
-    capture: float = bounded(30.0, 0.0, 180.0)
+    capture: float = values.field(30.0, 0.0, 180.0)
 
 
 class MPCController(ControllerBase):
@@ -138,8 +138,6 @@ class MPCController(ControllerBase):
         o: MPCOptions = self.options
         if ctx.model is None:
             raise ControllerError("mpc needs the Furuta model (tasks swingup, stabilize)")
-        if len(o.Q) != 4:
-            raise ControllerError(f"mpc Q needs 4 non-negative values, got {o.Q}")
         if o.solver == "rti" and not ca.has_conic(o.qp):
             raise ControllerError(f"QP solver {o.qp!r} is not in this CasADi; try -o qp=hpipm")
         if o.solver == "ipopt" and not ca.has_nlpsol("ipopt"):

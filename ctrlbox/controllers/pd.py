@@ -7,6 +7,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from ctrlbox import values
 from ctrlbox.controllers.base import (
     ControlContext,
     ControllerBase,
@@ -22,7 +23,7 @@ PD_PRESETS: dict[str, tuple[float, float, float, float]] = {
 
 
 @dataclass(frozen=True)
-class PDOptions:
+class PDOptions(values.Checked):
     """Options of :class:`PDController`.
 
     gains : K = (k_theta V/rad, k_alpha V/rad, k_theta_dot V·s/rad, k_alpha_dot V·s/rad);
@@ -31,7 +32,7 @@ class PDOptions:
     """
 
     gains: tuple[float, ...] = ()
-    preset: str = "paper"
+    preset: str = values.field("paper", choices=tuple(PD_PRESETS))
 
 
 class PDController(ControllerBase):
@@ -56,10 +57,6 @@ class PDController(ControllerBase):
     def __init__(self, ctx: ControlContext, **options: object) -> None:
         super().__init__(ctx, **options)
         opts: PDOptions = self.options
-        if opts.preset not in PD_PRESETS:
-            raise ControllerError(
-                f"unknown pd preset {opts.preset!r}; valid presets: {', '.join(PD_PRESETS)}"
-            )
         gains = opts.gains or PD_PRESETS[opts.preset]
         if len(gains) != 4:
             raise ControllerError(f"pd gains need 4 values (θ, α, θ̇, α̇), got {len(gains)}")

@@ -7,11 +7,12 @@ from typing import ClassVar
 
 import numpy as np
 
+from ctrlbox import values
 from ctrlbox.controllers.base import ControlContext, ControllerBase, ControllerError
 
 
 @dataclass(frozen=True)
-class PendulumEnergyOptions:
+class PendulumEnergyOptions(values.Checked):
     """Options of :class:`PendulumEnergy`.
 
     Q : diagonal of the LQR's state weight (θ, θ̇), in 1/rad² and s²/rad². The default is the
@@ -24,10 +25,10 @@ class PendulumEnergyOptions:
     Er : the energy the pump drives to, J (0: the upright at rest).
     """
 
-    Q: tuple[float, ...] = (1.0, 0.1)
-    R: float = 0.001
-    k: float = 10.0
-    catch_angle: float = 0.4
+    Q: tuple[float, ...] = values.field((1.0, 0.1), 0.0, size=2)
+    R: float = values.field(0.001, 0.0, low_open=True)
+    k: float = values.field(10.0, 0.0)
+    catch_angle: float = values.field(0.4, 0.0, 3.15, low_open=True)
     Er: float = 0.0
 
 
@@ -65,10 +66,6 @@ class PendulumEnergy(ControllerBase):
             raise ControllerError(f"{self.name} runs on task {self.tasks[0]}, not on {ctx.task!r}")
         super().__init__(ctx, **options)
         opts: PendulumEnergyOptions = self.options
-        if len(opts.Q) != 2 or min(opts.Q) < 0:
-            raise ControllerError(f"pendulum-energy Q needs 2 non-negative values, got {opts.Q}")
-        if opts.R <= 0 or opts.k < 0 or opts.catch_angle <= 0:
-            raise ControllerError(f"pendulum-energy needs R > 0, k >= 0, catch_angle > 0: {opts}")
         import control  # imports matplotlib: only pay for it when an LQR is designed
 
         self.g, self.m, self.l, self.max_torque = pendulum_parameters()
@@ -88,7 +85,7 @@ class PendulumEnergy(ControllerBase):
         return 0.5 * J * theta_dot**2 + self.m * self.g * self.l / 2 * (np.cos(theta) - 1.0)
 
     def __call__(self, x: np.ndarray, reward: np.ndarray | None = None) -> np.ndarray:
-        x = _batch(x, 3, self.name)
+        x = values.as_rows(x, 3, f"{self.name}'s observation", ControllerError)
         o: PendulumEnergyOptions = self.options
         theta, theta_dot = np.arctan2(x[:, 1], x[:, 0]), x[:, 2]
         direction = np.where(theta_dot == 0.0, 1.0, theta_dot)
@@ -107,15 +104,3 @@ def pendulum_parameters() -> tuple[float, float, float, float]:
         return float(env.g), float(env.m), float(env.l), float(env.max_torque)
     finally:
         env.close()
-
-
-def _batch(x: np.ndarray, size: int, owner: str) -> np.ndarray:
-    x = np.asarray(x, dtype=float)
-    if x.ndim == 1:
-        x = x[None, :]
-    if x.ndim != 2 or x.shape[1] != size:
-        raise ControllerError(
-            f"{owner} takes the environment's observation, shape ({size},) or (B, {size}); "
-            f"got {x.shape}"
-        )
-    return x

@@ -3,8 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import ClassVar
+
+from ctrlbox import values
+
+
+def _positive(default: float | None) -> float:
+    """A physical constant: finite and > 0."""
+    return values.field(default, 0.0, low_open=True)
 
 
 @dataclass(frozen=True)
@@ -28,19 +35,19 @@ class FurutaParams:
     encoder_counts : encoder resolution, counts per revolution (both joints).
     """
 
-    g: float = 9.81
-    Rm: float = 8.4
-    km: float = 0.042
-    Mr: float = 0.095
-    Lr: float = 0.085
-    Dr: float = 5e-6
-    Mp: float = 0.024
-    Lp: float = 0.129
-    Dp: float = 1e-6
-    Jr: float = field(default=None)  # type: ignore[assignment]
-    Jp: float = field(default=None)  # type: ignore[assignment]
-    voltage_limit: float = 5.0
-    encoder_counts: int = 2048
+    g: float = _positive(9.81)
+    Rm: float = _positive(8.4)
+    km: float = values.field(0.042, 0.0)
+    Mr: float = _positive(0.095)
+    Lr: float = _positive(0.085)
+    Dr: float = values.field(5e-6, 0.0)
+    Mp: float = _positive(0.024)
+    Lp: float = _positive(0.129)
+    Dp: float = values.field(1e-6, 0.0)
+    Jr: float = _positive(None)  # type: ignore[assignment]
+    Jp: float = _positive(None)  # type: ignore[assignment]
+    voltage_limit: float = _positive(5.0)
+    encoder_counts: int = values.field(2048, 4, 2**24)
 
     PRESETS: ClassVar[dict[str, dict[str, float]]] = {
         "paper": {},
@@ -52,16 +59,7 @@ class FurutaParams:
             object.__setattr__(self, "Jr", self.Mr * self.Lr**2 / 12.0)
         if self.Jp is None:
             object.__setattr__(self, "Jp", self.Mp * self.Lp**2 / 12.0)
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            if f.name in ("Dr", "Dp"):
-                if value < 0:
-                    raise ValueError(f"{f.name} must be >= 0, got {value}")
-            elif f.name == "km":
-                if value < 0:
-                    raise ValueError(f"km must be >= 0, got {value}")
-            elif value <= 0:
-                raise ValueError(f"{f.name} must be > 0, got {value}")
+        values.validate(self)
 
     @classmethod
     def preset(cls, name: str) -> FurutaParams:

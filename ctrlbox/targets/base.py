@@ -7,6 +7,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from ctrlbox import values
+from ctrlbox.estimators import ESTIMATORS
+
 
 class TargetError(RuntimeError):
     """The target failed (lost link, stale data, safety stop); the run ends with a zero command."""
@@ -44,7 +47,7 @@ class Target(Protocol):
 
 
 @dataclass(frozen=True)
-class SensorModel:
+class SensorModel(values.Checked):
     """Encoder model of the simulated target (and a description of the real one).
 
     counts_per_rev : encoder resolution; angles are quantized to 2π/counts_per_rev.
@@ -53,18 +56,10 @@ class SensorModel:
     estimator : state estimator that turns the angles into the full state (``kalman``, ``diff``).
     """
 
-    counts_per_rev: int = 2048
-    noise_counts: float = 0.0
-    latency_steps: int = 1
-    estimator: str = "kalman"
-
-    def __post_init__(self) -> None:
-        if self.counts_per_rev < 4:
-            raise ValueError(f"counts_per_rev must be >= 4, got {self.counts_per_rev}")
-        if self.noise_counts < 0:
-            raise ValueError(f"noise_counts must be >= 0, got {self.noise_counts}")
-        if self.latency_steps < 0:
-            raise ValueError(f"latency_steps must be >= 0, got {self.latency_steps}")
+    counts_per_rev: int = values.field(2048, 4, 2**24)
+    noise_counts: float = values.field(0.0, 0.0, 1e6)
+    latency_steps: int = values.field(1, 0, 1000)  # a delay line of that many states
+    estimator: str = values.field("kalman", choices=tuple(ESTIMATORS))
 
 
 @dataclass(frozen=True)

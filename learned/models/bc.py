@@ -21,33 +21,28 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
-from ctrlbox.learned.models.tokens import ActionHead, WindowPolicy, check_compat
+from ctrlbox import values
+from ctrlbox.learned.models.tokens import ActionHead, WindowPolicy
+from ctrlbox.learned.train import COMPATS
 
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU}
 
 
 @dataclass
-class BCConfig:
+class BCConfig(values.Checked):
     """Behaviour-cloning hyperparameters; defaults are the paper's table."""
 
-    state_dim: int = 6  # [cos θ, sin θ, cos α, sin α, θ̇, α̇]
-    act_dim: int = 1  # motor voltage
-    K: int = 20  # stacked states
-    n_layer: int = 3  # hidden layers
-    hidden: int = 256
-    dropout: float = 0.0  # after each hidden activation
-    activation: str = "tanh"  # "tanh" (released sb-bc) | "relu" (DT repo's MLPBCModel)
-    max_action: float = 5.0  # V; the head is tanh × max_action
-    compat: str = "paper"  # accepted for a uniform CLI; the released BC has no defect
-
-    def __post_init__(self) -> None:
-        check_compat(self.compat)
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(
-                f"activation must be one of {list(ACTIVATIONS)}, got {self.activation!r}"
-            )
-        if self.n_layer < 1:
-            raise ValueError(f"n_layer must be at least 1, got {self.n_layer}")
+    state_dim: int = values.field(6, 1, 4096)  # [cos θ, sin θ, cos α, sin α, θ̇, α̇]
+    act_dim: int = values.field(1, 1, 256)  # motor voltage
+    K: int = values.field(20, 1, 100_000)  # stacked states
+    n_layer: int = values.field(3, 1, 256)  # hidden layers
+    hidden: int = values.field(256, 1, 65536)
+    dropout: float = values.field(0.0, 0.0, 1.0, high_open=True)  # after each hidden activation
+    # "tanh" (released sb-bc) | "relu" (DT repo's MLPBCModel)
+    activation: str = values.field("tanh", choices=tuple(ACTIVATIONS))
+    max_action: float = values.field(5.0, 0.0, 1e6, low_open=True)  # V; the head is tanh × it
+    # accepted for a uniform CLI; the released BC has no defect
+    compat: str = values.field("paper", choices=COMPATS)
 
     @property
     def action_scale(self) -> float:

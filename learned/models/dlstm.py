@@ -36,40 +36,41 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
+from ctrlbox import values
 from ctrlbox.learned.models.tokens import (
     ActionHead,
     TokenEmbedding,
     WindowPolicy,
-    check_compat,
     parse_timestep_init,
     real_steps,
 )
+from ctrlbox.learned.train import COMPATS
 
 
 @dataclass
-class DLSTMConfig:
+class DLSTMConfig(values.Checked):
     """Decision LSTM hyperparameters; defaults are the paper's table."""
 
-    state_dim: int = 6  # [cos θ, sin θ, cos α, sin α, θ̇, α̇]
-    act_dim: int = 1  # motor voltage
-    K: int = 20  # context length in steps (3K tokens)
-    n_layer: int = 3
-    hidden: int = 128
-    dropout: float = 0.1  # between LSTM layers (nn.LSTM's dropout)
-    max_ep_len: int = 1500  # size of the optional timestep embedding
+    state_dim: int = values.field(6, 1, 4096)  # [cos θ, sin θ, cos α, sin α, θ̇, α̇]
+    act_dim: int = values.field(1, 1, 256)  # motor voltage
+    K: int = values.field(20, 1, 100_000)  # context length in steps (3K tokens)
+    n_layer: int = values.field(3, 1, 256)
+    hidden: int = values.field(128, 1, 65536)
+    # between LSTM layers (nn.LSTM's dropout)
+    dropout: float = values.field(0.1, 0.0, 1.0, high_open=True)
+    max_ep_len: int = values.field(1500, 1, 100_000_000)  # size of the optional timestep embedding
     timestep_init: str | float = "none"  # the paper's DLSTM has none; DT's options allowed
-    max_action: float = 5.0  # V; the head is tanh × max_action
-    compat: str = "paper"  # "release": recurrence across the batch, defect (1)
+    max_action: float = values.field(5.0, 0.0, 1e6, low_open=True)  # V; the head is tanh × it
+    # "release": recurrence across the batch, defect (1)
+    compat: str = values.field("paper", choices=COMPATS)
     # Steps per training sequence; 0: K, the paper's windows. Longer sequences (up to whole
     # episodes) train the LSTM on the long histories streaming inference carries (see the module
     # docstring); inference in window mode still uses K.
-    train_sequence: int = 0
+    train_sequence: int = values.field(0, 0, 100_000_000)
 
     def __post_init__(self) -> None:
-        check_compat(self.compat)
         self.timestep_init = parse_timestep_init(self.timestep_init)
-        if self.train_sequence < 0:
-            raise ValueError(f"train_sequence must be 0 (= K) or more, got {self.train_sequence}")
+        super().__post_init__()
 
     @property
     def sequence_length(self) -> int:

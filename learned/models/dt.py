@@ -26,44 +26,43 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
+from ctrlbox import values
 from ctrlbox.learned.models.tokens import (
     ActionHead,
     TokenEmbedding,
     WindowPolicy,
-    check_compat,
     parse_timestep_init,
     real_steps,
 )
+from ctrlbox.learned.train import COMPATS
 
 ACTIVATIONS = {"relu": nn.ReLU, "gelu": lambda: nn.GELU(approximate="tanh"), "tanh": nn.Tanh}
 
 
 @dataclass
-class DTConfig:
+class DTConfig(values.Checked):
     """Decision Transformer hyperparameters; defaults are the paper's table (see module doc)."""
 
-    state_dim: int = 6  # [cos θ, sin θ, cos α, sin α, θ̇, α̇]
-    act_dim: int = 1  # motor voltage
-    K: int = 20  # context length in steps (3K tokens)
-    n_layer: int = 3
-    n_head: int = 1
-    hidden: int = 128
-    dropout: float = 0.1  # embedding, attention and residual dropout (GPT-2's three)
-    activation: str = "relu"  # GPT-2 MLP: "relu" (DT's default) | "gelu" | "tanh"
-    max_ep_len: int = 1500  # timestep embedding size: the whole 6 s episode at 250 Hz
+    state_dim: int = values.field(6, 1, 4096)  # [cos θ, sin θ, cos α, sin α, θ̇, α̇]
+    act_dim: int = values.field(1, 1, 256)  # motor voltage
+    K: int = values.field(20, 1, 100_000)  # context length in steps (3K tokens)
+    n_layer: int = values.field(3, 1, 256)
+    n_head: int = values.field(1, 1, 256)
+    hidden: int = values.field(128, 1, 65536)
+    # embedding, attention and residual dropout (GPT-2's three)
+    dropout: float = values.field(0.1, 0.0, 1.0, high_open=True)
+    # GPT-2 MLP: "relu" (DT's default) | "gelu" | "tanh"
+    activation: str = values.field("relu", choices=tuple(ACTIVATIONS))
+    # timestep embedding size: the whole 6 s episode at 250 Hz
+    max_ep_len: int = values.field(1500, 1, 100_000_000)
     timestep_init: str | float = "default"  # "default" N(0,1) | "none" | std, e.g. 0.02
-    max_action: float = 5.0  # V; the head is tanh × max_action
-    compat: str = "paper"  # "release": action scale ignored (±1), defect (2)
+    max_action: float = values.field(5.0, 0.0, 1e6, low_open=True)  # V; the head is tanh × it
+    # "release": action scale ignored (±1), defect (2)
+    compat: str = values.field("paper", choices=COMPATS)
 
     def __post_init__(self) -> None:
-        check_compat(self.compat)
         self.timestep_init = parse_timestep_init(self.timestep_init)
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(
-                f"activation must be one of {list(ACTIVATIONS)}, got {self.activation!r}"
-            )
-        if self.n_layer < 1:
-            raise ValueError(f"n_layer must be at least 1, got {self.n_layer}")
+        super().__post_init__()
         if self.hidden % self.n_head:
             raise ValueError(f"hidden={self.hidden} is not divisible by n_head={self.n_head}")
 

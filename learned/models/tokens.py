@@ -48,13 +48,6 @@ def parse_timestep_init(value: str | float) -> str | float:
     return std
 
 
-def check_compat(value: str) -> str:
-    """Check a ``compat`` option: ``"paper"`` (correct models) or ``"release"`` (released code)."""
-    if value not in ("paper", "release"):
-        raise ValueError(f"compat must be 'paper' or 'release', got {value!r}")
-    return value
-
-
 def real_steps(attention_mask: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor:
     """The attention mask as bool (B, K); all True where no mask is given."""
     if attention_mask is None:

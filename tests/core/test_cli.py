@@ -66,7 +66,7 @@ def test_run_prints_a_summary_table():
         (["-c", "lqr", "--handover", "xyz"], "valid controllers"),
         (["-c", "lqr", "--target", "moon"], "valid targets: "),
         (["-c", "lqr", "--task", "balance"], "balance"),
-        (["-c", "lqr", "-o", "Q=1,2"], "4 non-negative values"),
+        (["-c", "lqr", "-o", "Q=1,2"], "needs 4 values"),
         (["-c", "lqr", "-o", "speed=3"], "valid options: Q, R, discrete"),
         (["-c", "lqr", "-o", "oops"], "KEY=VALUE"),
         (["-c", "lqr", "--handover-angle", "30"], "needs --handover"),

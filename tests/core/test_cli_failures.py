@@ -35,7 +35,8 @@ def one_line_error(p: subprocess.CompletedProcess) -> str:
         (["--duration", "inf"], "--duration must be a finite number"),
         (["--takeover-after", "nan"], "--takeover-after must be a finite number"),
         (["--handover", "pd", "--handover-angle", "nan"], "--handover-angle must be a finite"),
-        (["--handover", "pd", "--handover-angle", "-5"], "--handover-angle must be in (0, 180]"),
+        (["--handover", "pd", "--handover-angle", "-5"], "--handover-angle must be in (0, 180)"),
+        (["--handover", "pd", "--handover-angle", "180"], "--handover-angle must be in (0, 180)"),
         (["--sensor-model", "--sensor-latency", "1000000000"], "--sensor-latency must be in"),
     ],
 )

@@ -212,7 +212,7 @@ def test_a_stale_link_is_taken_over(tmp_path):
 @pytest.mark.parametrize(
     ("option", "message"),
     [
-        ("arm_limit=-1", "option 'arm_limit' of target 'hw' must be in (0, 3.14159], got -1.0"),
+        ("arm_limit=-1", "option 'arm_limit' of target 'hw' must be in (0, 3.14159], got -1"),
         ("arm_limit=nan", "option 'arm_limit' of target 'hw' must be a finite number"),
         ("zero=sideways", "option 'zero' of target 'hw' must be one of rest, device"),
         ("speed=3", "valid options: tlog, zero, arm_limit, stale_periods"),
@@ -242,9 +242,11 @@ def test_the_arm_limit_lives_in_one_place():
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--alpha-offset", "nan"], "--alpha-offset must be a finite angle in rad, got nan"),
-        (["--delay-ms", "inf"], "--delay-ms must be >= 0 ms, got inf"),
-        (["--rate", "nan"], "--rate must be in (0, 10000] Hz, got nan"),
+        (["--alpha-offset", "nan"], "--alpha-offset must be a finite number, got nan"),
+        (["--delay-ms", "inf"], "--delay-ms must be a finite number, got inf"),
+        (["--delay-ms", "-1"], "--delay-ms must be >= 0 ms, got -1"),
+        (["--rate", "nan"], "--rate must be a finite number, got nan"),
+        (["--rate", "0"], "--rate must be in (0, 10000] Hz, got 0"),
     ],
 )
 def test_emulator_numbers_are_checked(tmp_path, args, message):

@@ -49,7 +49,7 @@ def trained(dataset, tmp_path_factory) -> Path:
         (["--eval-episodes", "0"], "--eval-episodes must be in [1, 100000], got 0"),
         (["--lr", "nan"], "--lr must be a finite number, got nan"),
         (["--epochs", "0"], "--epochs must be in [1, 1e+06], got 0"),
-        (["--device", "tpu"], "unknown --device 'tpu'; valid: auto, cpu, cuda"),
+        (["--device", "tpu"], "--device must be one of auto, cpu, cuda, got 'tpu'"),
         (["--model-option", "K=nan"], "--model-option K must be a finite int"),
         (["--model-option", "depth=3"], "'bc' models have no option(s) depth"),
     ],
