@@ -37,7 +37,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ctrlbox.learned.train import COMPATS, KINDS
+from ctrlbox import values
+from ctrlbox.learned.choices import COMPATS, KINDS
+from ctrlbox.learned.train import TrainConfig
 
 MODELS = KINDS  # the models a grid entry may name (TrainConfig's choices)
 BUDGET_KEYS = {
@@ -251,12 +253,12 @@ def load_experiment(path: str | Path, known_tasks: list[str] | None = None) -> E
                     f"unknown budget key {key!r}; budget keys: {', '.join(BUDGET_KEYS)}",
                 )
             kind = BUDGET_KEYS[key]
-            too_small = kind is int and isinstance(value, int) and value < (key != "warmup_steps")
-            if not isinstance(value, kind) or too_small:
-                raise err(
-                    _line_of(lines, header, key=key),
-                    f"budget {name}: {key} must be a positive {kind.__name__}, got {value!r}",
-                )
+            if not isinstance(value, kind) or isinstance(value, bool):
+                bad = f"must be {'an integer' if kind is int else 'a string'}, got {value!r}"
+            else:  # the range of the TrainConfig field the budget sets
+                bad = values.rule_of(TrainConfig, key).problem(value) if kind is int else None
+            if bad:
+                raise err(_line_of(lines, header, key=key), f"budget {name}: {key} {bad}")
         missing = sorted(set(BUDGET_KEYS) - {"description"} - set(table))
         if missing:
             raise err(_line_of(lines, header), f"budget {name} lacks {', '.join(missing)}")
@@ -340,17 +342,22 @@ def load_experiment(path: str | Path, known_tasks: list[str] | None = None) -> E
                     or _line_of(lines, "[[grid]]", nth=n, key=what),
                     f"unknown {what} {bad[0]!r}; valid: {', '.join(valid)}",
                 )
-        if not all(isinstance(s, int) and s >= 0 for s in seeds):
+        seed_rule = values.rule_of(TrainConfig, "seed")
+        if not all(isinstance(s, int) and not seed_rule.problem(s) for s in seeds):
             raise err(
-                _line_of(lines, "[[grid]]", nth=n, key="seeds"), "seeds must be integers >= 0"
+                _line_of(lines, "[[grid]]", nth=n, key="seeds"),
+                f"seeds must be integers {seed_rule.describe()}",
             )
         options = tuple(sorted(entry.get("model_options", {}).items()))
         batch_size = entry.get("batch_size", 0)
         wrong = isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1
-        if "batch_size" in entry and wrong:
+        if "batch_size" in entry and (
+            wrong or values.rule_of(TrainConfig, "batch_size").problem(batch_size)
+        ):
+            high = values.rule_of(TrainConfig, "batch_size").high
             raise err(
                 _line_of(lines, "[[grid]]", nth=n, key="batch_size"),
-                f"batch_size must be an integer >= 1, got {batch_size!r}",
+                f"batch_size must be an integer in [1, {high:g}], got {batch_size!r}",
             )
         spec = datasets[entry["dataset"]]
         for model, compat, seed in itertools.product(models, compats, seeds):

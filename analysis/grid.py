@@ -106,7 +106,7 @@ def finished_cell(
 ) -> tuple[dict[str, Any], Path] | tuple[None, None]:
     """The result and checkpoint folder of a finished cell trained in ``precision``, else in
     another precision; (None, None) when no precision has both."""
-    from ctrlbox.learned.train import PRECISIONS
+    from ctrlbox.learned.choices import PRECISIONS
 
     for p in dict.fromkeys((precision, *PRECISIONS)):
         result = read_result(result_path(results, budget, cell, p))
@@ -511,7 +511,7 @@ def make_jobs(
     collected yet (by dataset id). ``allow_dirty``: the jobs' results say they were trained from
     code with uncommitted changes, where the checkout has some."""
     from ctrlbox.learned.datasets import DatasetError
-    from ctrlbox.learned.train import PRECISIONS
+    from ctrlbox.learned.choices import PRECISIONS
 
     code = code_version()
     checksums: dict[str, str | None] = {}

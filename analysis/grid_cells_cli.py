@@ -147,7 +147,7 @@ def train_hint(
     these; else an ``--only`` a cell), with --force where a cell has its result but no checkpoint
     (the checkpoints are not committed: a fresh clone has the results alone)."""
     from ctrlbox.analysis.grid import read_result, result_path
-    from ctrlbox.learned.train import PRECISIONS
+    from ctrlbox.learned.choices import PRECISIONS
 
     have_result = [
         c

@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 
 from ctrlbox.cli_output import fail
-from ctrlbox.learned.train import PRECISIONS
+from ctrlbox.learned.choices import PRECISIONS
 
 FileArg = Annotated[Path, typer.Argument(help="Experiment file, e.g. experiments/paper.toml.")]
 ResultsOpt = Annotated[

@@ -27,6 +27,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from ctrlbox import values
+
 ENCODER_COUNTS = 2048  # counts per revolution of both encoders (FurutaParams.encoder_counts)
 ENCODER_STEP = 2 * math.pi / ENCODER_COUNTS  # rad per count
 
@@ -63,10 +65,10 @@ class _BatchEstimator:
     """Argument checks shared by the estimators: B episodes, angles (B, 2), voltages (B,)."""
 
     def __init__(self, dt: float, batch_size: int) -> None:
-        if not (math.isfinite(dt) and dt > 0):
-            raise ValueError(f"dt must be a positive number of seconds, got {dt}")
-        if int(batch_size) != batch_size or batch_size < 1:
-            raise ValueError(f"batch_size must be an integer >= 1, got {batch_size}")
+        values.check(dt, "dt", low=0.0, low_open=True, unit="s")
+        values.check(batch_size, "batch_size", low=1)
+        if int(batch_size) != batch_size:
+            raise values.BadValueError(f"batch_size must be an integer, got {batch_size}")
         self.dt = float(dt)
         self.batch_size = int(batch_size)
         self._ready = False
@@ -157,10 +159,8 @@ class KalmanRateEstimator(_BatchEstimator):
         steady_state: bool = True,
     ) -> None:
         super().__init__(dt, batch_size)
-        if not (math.isfinite(accel_std) and accel_std > 0):
-            raise ValueError(f"accel_std must be > 0 rad/s², got {accel_std}")
-        if not (math.isfinite(angle_std) and angle_std > 0):
-            raise ValueError(f"angle_std must be > 0 rad, got {angle_std}")
+        values.check(accel_std, "accel_std", low=0.0, low_open=True, unit="rad/s²")
+        values.check(angle_std, "angle_std", low=0.0, low_open=True, unit="rad")
         # Importing filterpy takes ~0.85 s (mostly scipy): do it only where a filter is built.
         from filterpy.common import Q_discrete_white_noise
         from filterpy.kalman import KalmanFilter
@@ -257,8 +257,7 @@ class DifferentiatorEstimator(_BatchEstimator):
 
     def __init__(self, dt: float, batch_size: int = 1, cutoff: float = 50.0) -> None:
         super().__init__(dt, batch_size)
-        if not (math.isfinite(cutoff) and cutoff > 0):
-            raise ValueError(f"cutoff must be > 0 rad/s, got {cutoff}")
+        values.check(cutoff, "cutoff", low=0.0, low_open=True, unit="rad/s")
         self.cutoff = float(cutoff)
         k = 2.0 / self.dt
         b0 = self.cutoff * k / (k + self.cutoff)

@@ -46,8 +46,8 @@ from ctrlbox.controllers.base import (
     ControllerBase,
     ControllerError,
 )
+from ctrlbox.learned.choices import PRECISIONS
 from ctrlbox.learned.controller_stream import StreamingStep
-from ctrlbox.learned.train import PRECISIONS
 from ctrlbox.tasks import get_task
 from ctrlbox.tasks.furuta import observation as furuta_observation
 

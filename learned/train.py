@@ -22,13 +22,9 @@ import numpy as np
 from ctrlbox import values
 from ctrlbox.atomic import write_json
 from ctrlbox.doctor import BF16_FLAGS
+from ctrlbox.learned.choices import COMPATS, DEVICES, KINDS, PRECISIONS
 
 PAPER_BATCH = {"dt": 64, "dlstm": 64, "bc": 128}
-# The choices of a training run's fields (TrainConfig), used by the grid and the report too.
-KINDS = ("dt", "dlstm", "bc")  # the models (ctrlbox.learned.models)
-COMPATS = ("paper", "release")  # correct models, or the released code's two defects
-PRECISIONS = ("fp32", "bf16")
-DEVICES = ("auto", "cpu", "cuda")
 # The training precision where none is asked for (train, grid, report). bf16 because one cell per
 # model trained both ways returned the same (stabilize, 0.5 V data: DT 5.9879 vs 5.9879, DLSTM
 # 5.9856 vs 5.9856, BC 5.9855 vs 5.9855) in 1.7-1.9x less CPU time; the pairs are in

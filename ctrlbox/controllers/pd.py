@@ -31,7 +31,7 @@ class PDOptions(values.Checked):
     preset : ``paper`` (K = [−1, 20, −0.5, 1.25]) or ``quanser`` (K = [−2, 35, −1.5, 3]).
     """
 
-    gains: tuple[float, ...] = ()
+    gains: tuple[float, ...] = values.field(())  # any sign; finite
     preset: str = values.field("paper", choices=tuple(PD_PRESETS))
 
 

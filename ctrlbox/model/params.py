@@ -15,7 +15,7 @@ def _positive(default: float | None) -> float:
 
 
 @dataclass(frozen=True)
-class FurutaParams:
+class FurutaParams(values.Checked):
     """Parameters of a Furuta pendulum driven by a DC motor (SI units).
 
     The default values are the ones the paper's simulation used: the Quanser Qube-Servo 2 with
@@ -59,7 +59,7 @@ class FurutaParams:
             object.__setattr__(self, "Jr", self.Mr * self.Lr**2 / 12.0)
         if self.Jp is None:
             object.__setattr__(self, "Jp", self.Mp * self.Lp**2 / 12.0)
-        values.validate(self)
+        super().__post_init__()
 
     @classmethod
     def preset(cls, name: str) -> FurutaParams:

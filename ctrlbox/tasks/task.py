@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ctrlbox import values
+
 KINDS = ("furuta", "gym")
 
 
@@ -96,12 +98,4 @@ class Task:
 
     def check_input(self, x: np.ndarray) -> np.ndarray:
         """``x`` as a (B, state_dim) float batch; another shape raises ValueError."""
-        x = np.asarray(x, dtype=float)
-        if x.ndim == 1:
-            x = x[None, :]
-        if x.ndim != 2 or x.shape[1] != self.state_dim:
-            raise ValueError(
-                f"task {self.name!r}: a controller input has shape ({self.state_dim},) or "
-                f"(B, {self.state_dim}), got {x.shape}"
-            )
-        return x
+        return values.as_rows(x, self.state_dim, f"task {self.name!r}: a controller input")

@@ -22,8 +22,8 @@ import torch
 import torch.nn as nn
 
 from ctrlbox import values
+from ctrlbox.learned.choices import COMPATS
 from ctrlbox.learned.models.tokens import ActionHead, WindowPolicy
-from ctrlbox.learned.train import COMPATS
 
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU}
 

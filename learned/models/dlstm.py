@@ -37,6 +37,7 @@ import torch
 import torch.nn as nn
 
 from ctrlbox import values
+from ctrlbox.learned.choices import COMPATS
 from ctrlbox.learned.models.tokens import (
     ActionHead,
     TokenEmbedding,
@@ -44,7 +45,6 @@ from ctrlbox.learned.models.tokens import (
     parse_timestep_init,
     real_steps,
 )
-from ctrlbox.learned.train import COMPATS
 
 
 @dataclass

@@ -27,6 +27,7 @@ import torch
 import torch.nn as nn
 
 from ctrlbox import values
+from ctrlbox.learned.choices import COMPATS
 from ctrlbox.learned.models.tokens import (
     ActionHead,
     TokenEmbedding,
@@ -34,7 +35,6 @@ from ctrlbox.learned.models.tokens import (
     parse_timestep_init,
     real_steps,
 )
-from ctrlbox.learned.train import COMPATS
 
 ACTIVATIONS = {"relu": nn.ReLU, "gelu": lambda: nn.GELU(approximate="tanh"), "tanh": nn.Tanh}
 

@@ -118,7 +118,11 @@ def results_of(folder: Path) -> dict[str, dict]:
             16,
             "tiny.bc.paper.s0 is made twice (also by the grid at line 12)",
         ),
-        ('[[grid]]\ndataset = "tiny"\nbatch_size = 0\n', 14, "batch_size must be an integer >= 1"),
+        (
+            '[[grid]]\ndataset = "tiny"\nbatch_size = 0\n',
+            14,
+            "batch_size must be an integer in [1, 1e+06]",
+        ),
         (
             '[[grid]]\ndataset = "tiny"\nmodels = ["bc"]\n\n[[rig]]\nrow = "r"\n'
             'cell = "tiny.bc.paper.s0"\nseeds = [0, 1]\n',

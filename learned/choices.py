@@ -1,0 +1,11 @@
+"""The choices of the learned room's options, once: models, compat modes, precisions, devices.
+
+Training's config (:class:`ctrlbox.learned.train.TrainConfig`), the models' configs, the learned
+controllers, the grid and the report read them from here; this module imports nothing, so any of
+them may.
+"""
+
+KINDS = ("dt", "dlstm", "bc")  # the models (ctrlbox.learned.models)
+COMPATS = ("paper", "release")  # correct models, or the released code's two defects
+PRECISIONS = ("fp32", "bf16")
+DEVICES = ("auto", "cpu", "cuda")
