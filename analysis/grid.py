@@ -510,8 +510,8 @@ def make_jobs(
     ``force``: then they train again, in ``precision``), and the cells that wait for a dataset not
     collected yet (by dataset id). ``allow_dirty``: the jobs' results say they were trained from
     code with uncommitted changes, where the checkout has some."""
-    from ctrlbox.learned.datasets import DatasetError
     from ctrlbox.learned.choices import PRECISIONS
+    from ctrlbox.learned.datasets import DatasetError
 
     code = code_version()
     checksums: dict[str, str | None] = {}

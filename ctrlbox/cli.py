@@ -68,8 +68,12 @@ def run(
         typer.Option(help="Task: Furuta swingup or stabilize, or gym pendulum, inverted-pendulum."),
     ] = TaskName.swingup,
     target: Annotated[
-        str, typer.Option(help="Target to drive: `sim`, or `hw` with ctrlbox.hw.")
-    ] = ("sim"),
+        str | None,
+        typer.Option(
+            help="Target to drive (see `ctrlbox controllers`): `sim` (the Furuta tasks' default), "
+            "`gymnasium` (the gym tasks' default: their environments), `hw` with ctrlbox.hw."
+        ),
+    ] = None,
     handover: Annotated[
         str | None,
         typer.Option(help="Stabilizer that takes over near upright (e.g. lqr, pd)."),
@@ -166,7 +170,7 @@ def run(
     from ctrlbox.registry import make_controller, target_class
     from ctrlbox.results import EpisodeResult
     from ctrlbox.targets.base import SensorModel, TargetConfig, TargetError
-    from ctrlbox.tasks import get_task
+    from ctrlbox.tasks import check_controller, get_task
     from ctrlbox.tasks.furuta import start_region
 
     # Every number checked where it is parsed (typer's ranges let NaN and infinity through).
@@ -179,11 +183,10 @@ def run(
     check_number(duration, "--duration", 0.0, low_open=True)
     check_number(takeover_after, "--takeover-after", 0.0)
     check_number(target_return, "--target-return")
-    if get_task(task.value).is_gym:
-        from ctrlbox.cli_gym import run_gym
-
+    task_spec = get_task(task.value)
+    if task_spec.is_gym:
         furuta_only = {
-            "--target": target != "sim",
+            "--target": target not in (None, "gymnasium"),
             "--handover": handover is not None,
             "--takeover-after": takeover_after is not None,
             "--sensor-model": sensor_model,
@@ -192,32 +195,40 @@ def run(
             "--params/--integrator/--backend": (params, integrator, backend)
             != ("paper", "rk4", "auto"),
         }
-        run_gym(
-            task.value, controller, option, checkpoint, target_return, episodes, seed,
-            batch_size, duration, json_out, furuta_only,
-        )  # fmt: skip
-        return
+        given = [flag for flag, used in furuta_only.items() if used]
+        if given:
+            fail(
+                f"{', '.join(given)}: Furuta-task options; task {task_spec.name!r} runs the "
+                f"gymnasium environment {task_spec.env_id} (controller, -o, --checkpoint, "
+                "--episodes, --seed, --batch-size, --duration apply)"
+            )
+    target = target or ("gymnasium" if task_spec.is_gym else "sim")
     if record is not None and record.suffix != ".rrd":
         fail(f"--record needs a .rrd path, got {record}")
     if (sensor_noise or sensor_latency != 1 or estimator != "kalman") and not sensor_model:
         fail("--sensor-noise, --sensor-latency and --estimator need --sensor-model")
-    if batch_size > 1 and target != "sim":
-        fail(f"--batch-size > 1 works on the sim target only, not {target!r}")
     if handover is None and handover_angle != 20.0:
         fail("--handover-angle needs --handover (e.g. --handover lqr)")
-    if target == "hw" and episodes > 1:
-        fail("--target hw runs one episode at a time (set its length with --duration)")
     try:
-        task_spec = get_task(task.value)
+        tgt_cls = target_class(target)
+        # A paced target (a rig) runs one episode at a time, as it comes.
+        if getattr(tgt_cls, "paced", False) and batch_size > 1:
+            fail(f"--batch-size > 1 runs on simulated targets, not on {target!r}")
+        if getattr(tgt_cls, "paced", False) and episodes > 1:
+            fail(f"--target {target} runs one episode at a time (set its length with --duration)")
         horizon = round(duration / task_spec.dt) if duration is not None else None
         check_size(episodes, min(batch_size, episodes), horizon or task_spec.horizon, task_spec.dt)
-        plant = FurutaModel(FurutaParams.preset(params), integrator=integrator, backend=backend)
+        plant = None
+        if not task_spec.is_gym:
+            preset = FurutaParams.preset(params)
+            plant = FurutaModel(preset, integrator=integrator, backend=backend)
         ctx = ControlContext(model=plant, dt=task_spec.dt, task=task_spec.name)
         options: dict = parse_kv(option, "--option")
         if checkpoint is not None:
             options["checkpoint"] = str(checkpoint)
         if target_return is not None:
             options["target_return"] = target_return
+        check_controller(controller, task_spec)
         ctrl = make_controller(controller, ctx, **options)
         name = controller
         if handover is not None:
@@ -248,7 +259,6 @@ def run(
         # Each target declares and checks its own options (an Options dataclass, as controllers
         # do): the core knows none of them.
         target_options = parse_kv(target_option, "--target-option")
-        tgt_cls = target_class(target)
         if realtime or getattr(tgt_cls, "paced", False):  # too slow for the period: now, not late
             for note in fit_realtime(ctrl, task_spec.dt):
                 err_console.print(note, highlight=False, soft_wrap=True)
@@ -256,7 +266,12 @@ def run(
             plant,
             task_spec.dt,
             TargetConfig(
-                sensor_model=sensor, seed=seed, port=port, baud=baud, options=target_options
+                sensor_model=sensor,
+                seed=seed,
+                port=port,
+                baud=baud,
+                options=target_options,
+                task=task_spec.name,
             ),
         )
         # A target that starts where it is (a rig) checks the pose against the task's start

@@ -1,4 +1,7 @@
-"""The control loop, the same for every target: read → estimate → act → write → record.
+"""The control loop, the one for every target and task: read → estimate → act → write → record.
+
+The Furuta tasks run on the ``sim`` and ``hw`` targets; the gym tasks on the ``gymnasium`` target
+(:mod:`ctrlbox.targets.gym`), whose environments give the reward and the end of an episode.
 
 It runs at a fixed period, as fast as possible or paced in real time (by its own clock, or by the
 target's samples on hardware), measures per-step compute latency and deadline misses, and commands
@@ -168,10 +171,15 @@ def run(
     cfg = config or LoopConfig()
     if cfg.episodes < 1 or cfg.batch_size < 1:
         raise ValueError("episodes and batch_size must be >= 1")
-    horizon = cfg.horizon or task.horizon
+    if task.reward is None and not callable(getattr(target, "reward", None)):
+        raise ValueError(
+            f"task {task.name!r} is a gymnasium environment: run it on the gymnasium target, "
+            f"not {target.name!r}"
+        )
+    horizon = min(cfg.horizon or task.horizon, task.horizon) if task.is_gym else cfg.horizon
+    horizon = horizon or task.horizon
     check_size(cfg.episodes, min(cfg.batch_size, cfg.episodes), horizon, task.dt)
-    rng = np.random.default_rng(cfg.seed)
-    starts = task.sample_start(rng, cfg.episodes)
+    starts = task.starts(cfg.seed, cfg.episodes)
     result = RunResult(
         controller=controller_name or getattr(controller, "name", type(controller).__name__),
         task=task.name,
@@ -211,6 +219,35 @@ def run(
     return result
 
 
+def simulate(
+    controller: Controller,
+    task: Task,
+    episodes: int,
+    seed: int | None = 0,
+    batch_size: int | None = None,
+    horizon: int | None = None,
+    on_episode: Callable[[int, EpisodeResult], None] | None = None,
+    controller_name: str | None = None,
+    model: object | None = None,
+) -> RunResult:
+    """``episodes`` episodes of ``controller`` on ``task``'s simulated target, ``batch_size`` at a
+    time (default: all at once): a gym task's environments, or the Furuta ``model`` (default: the
+    paper's plant) on the ``sim`` target. :func:`run` runs them; the target is closed after."""
+    from ctrlbox.targets import simulated_target
+
+    target = simulated_target(task, model)
+    config = LoopConfig(
+        episodes=episodes,
+        batch_size=min(batch_size or episodes, episodes),
+        seed=seed,
+        horizon=horizon,
+    )
+    try:
+        return run(target, controller, task, config, on_episode, controller_name)
+    finally:
+        target.close()
+
+
 def controller_stats(controller: object) -> dict | None:
     """What ``controller`` and those it wraps counted (their ``stats()``, merged), or None.
 
@@ -233,12 +270,15 @@ def _run_batch(
     task: Task,
     cfg: LoopConfig,
 ) -> tuple[list[EpisodeResult], int, str | None]:
-    n = x0.shape[0]
-    dt, reward, out_of_bounds = task.dt, task.reward, task.terminated
+    n, width = x0.shape[0], task.state_dim
+    # A gym task's environment rewards and ends its episodes: its target says how (GymTarget).
+    dt = task.dt
+    reward = task.reward or target.reward
+    out_of_bounds = task.terminated or target.terminated
     # np.full, not np.zeros: zeros are mapped lazily, and a long run would then take its memory
     # page by page while it runs (and fail late, or pause a real-time step for a page fault).
-    states = np.full((n, horizon + 1, 4), 0.0)
-    estimates = np.full((n, horizon, 4), 0.0)
+    states = np.full((n, horizon + 1, width), 0.0)
+    estimates = np.full((n, horizon, width), 0.0)
     actions = np.full((n, horizon), 0.0)
     applied = np.full((n, horizon), 0.0)
     rewards = np.full((n, horizon), 0.0)

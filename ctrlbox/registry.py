@@ -25,7 +25,10 @@ _BUILTIN = {
         "pendulum-energy": "ctrlbox.controllers.pendulum:PendulumEnergy",
         "invpend-lqr": "ctrlbox.controllers.invpend:InvPendLQR",
     },
-    TARGET_GROUP: {"sim": "ctrlbox.targets.sim:SimTarget"},
+    TARGET_GROUP: {
+        "sim": "ctrlbox.targets.sim:SimTarget",
+        "gymnasium": "ctrlbox.targets.gym:GymTarget",
+    },
 }
 
 

@@ -3,9 +3,9 @@
 A classical expert is any registered controller or ``A+B`` handover pair (e.g. ``energy+lqr``) run
 on a Furuta task by the core loop on the batched simulated target, or on a gym task
 (``pendulum``, ``inverted-pendulum``) on the environments themselves through gymnasium's vector
-API (:func:`ctrlbox.tasks.vector.run_vector`); optionally with Gaussian noise added to its command
-before the plant (:class:`NoisyController`). PPO behaviour policies are in
-:mod:`ctrlbox.learned.ppo`.
+API (the ``gymnasium`` target of :mod:`ctrlbox.targets.gym`), both in the one loop; optionally
+with Gaussian noise added to its command before the plant (:class:`NoisyController`). PPO
+behaviour policies are in :mod:`ctrlbox.learned.ppo`.
 """
 
 from __future__ import annotations
@@ -17,10 +17,9 @@ import numpy as np
 
 from ctrlbox.cli_output import progress_bar
 from ctrlbox.controllers.base import ControlContext, Controller
-from ctrlbox.loop import LoopConfig, run
+from ctrlbox.loop import simulate
 from ctrlbox.model import FurutaModel
 from ctrlbox.results import EpisodeResult
-from ctrlbox.targets.sim import SimTarget
 from ctrlbox.tasks import Task, get_task
 
 _PASSED_THROUGH = ("mode", "mode_names", "switches")
@@ -95,16 +94,9 @@ def rollout(
     spec = get_task(task)
     batch = min(batch_size, episodes)
     with progress_bar(label, episodes, show_progress) as set_done:
-        if spec.is_gym:
-            from ctrlbox.tasks.vector import run_vector
-
-            result = run_vector(
-                controller, spec, episodes, seed, batch, on_episode=lambda i, _: set_done(i + 1)
-            )
-        else:
-            target = SimTarget(FurutaModel(backend="auto"), spec.dt)
-            config = LoopConfig(episodes=episodes, batch_size=batch, seed=seed)
-            result = run(target, controller, spec, config, on_episode=lambda i, _: set_done(i + 1))
+        result = simulate(
+            controller, spec, episodes, seed, batch, on_episode=lambda i, _: set_done(i + 1)
+        )
     if result.stop_reason:
         raise RuntimeError(f"collection stopped: {result.stop_reason}")
     return result.episodes

@@ -383,35 +383,21 @@ def evaluate_checkpoint(
     ``options`` go to the learned controller (e.g. ``{"streaming": True}``).
 
     A gym task (``pendulum``, ``inverted-pendulum``) runs on its gymnasium environments through
-    the vector API (:func:`ctrlbox.tasks.vector.run_vector`); ``handover`` is for Furuta tasks.
+    the vector API (the ``gymnasium`` target); ``handover`` is for Furuta tasks.
     """
     from ctrlbox.controllers.base import ControlContext
     from ctrlbox.controllers.handover import HandoverSupervisor
     from ctrlbox.learned.checkpoint import checkpoint_info
-    from ctrlbox.loop import LoopConfig, run
+    from ctrlbox.loop import simulate
     from ctrlbox.model import FurutaModel
     from ctrlbox.registry import make_controller
-    from ctrlbox.targets.sim import SimTarget
     from ctrlbox.tasks import get_task
 
     kind = checkpoint_info(checkpoint)["kind"]
     spec = get_task(task)
-    if spec.is_gym:
-        from ctrlbox.tasks.vector import run_vector
-
-        if handover is not None:
-            raise ValueError(f"a handover works on the Furuta tasks, not on {spec.name!r}")
-        ctx = ControlContext(model=None, dt=spec.dt, task=spec.name)
-        policy = make_controller(  # threads=0: the trainer's thread setting stays
-            kind,
-            ctx,
-            checkpoint=str(checkpoint),
-            target_return=target_return,
-            threads=0,
-            **(options or {}),
-        )
-        return run_vector(policy, spec, episodes, seed, batch_size or episodes).returns
-    plant = FurutaModel(backend="auto")
+    if spec.is_gym and handover is not None:
+        raise ValueError(f"a handover works on the Furuta tasks, not on {spec.name!r}")
+    plant = None if spec.is_gym else FurutaModel(backend="auto")
     ctx = ControlContext(model=plant, dt=spec.dt, task=spec.name)
     controller = make_controller(  # threads=0: the trainer's thread setting stays
         kind,
@@ -423,10 +409,5 @@ def evaluate_checkpoint(
     )
     if handover is not None:
         controller = HandoverSupervisor(controller, make_controller(handover, ctx))
-    result = run(
-        SimTarget(plant, spec.dt),
-        controller,
-        spec,
-        LoopConfig(episodes=episodes, batch_size=batch_size or episodes, seed=seed),
-    )
+    result = simulate(controller, spec, episodes, seed, batch_size or episodes, model=plant)
     return result.returns

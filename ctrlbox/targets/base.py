@@ -72,6 +72,7 @@ class TargetConfig:
     port, baud : serial port and baud rate (``hw``).
     voltage_limit : clamp of the motor command, V.
     options : target-specific extras (name → value) from plugins.
+    task : the task's name (the ``gymnasium`` target runs that task's environments).
     """
 
     sensor_model: SensorModel | None = None
@@ -80,3 +81,4 @@ class TargetConfig:
     baud: int = 921600
     voltage_limit: float = 5.0
     options: dict = field(default_factory=dict)
+    task: str | None = None

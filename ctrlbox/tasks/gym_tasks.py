@@ -4,7 +4,7 @@
 Siebenborn et al. (2022) used four environments: the Furuta swing-up and stabilization (ctrlbox's
 ``swingup`` and ``stabilize``), gymnasium's ``Pendulum-v1`` (a swing-up) and MuJoCo's
 ``InvertedPendulum-v5`` (a stabilization). Nothing here copies or wraps those environments: a task
-names its gymnasium id, and :mod:`ctrlbox.tasks.vector` runs ``gymnasium.make_vec(id, n,
+names its gymnasium id, and :mod:`ctrlbox.targets.gym` runs ``gymnasium.make_vec(id, n,
 vectorization_mode="sync")`` with a controller. What a controller sees is the environment's
 observation; what it returns is the environment's action (clipped to the action space before the
 environment gets it, as stable-baselines3 clips); the reward, termination and horizon are the

@@ -8,9 +8,10 @@ Two kinds of task share the one :class:`Task` record:
   estimate ``(θ, α, θ̇, α̇)`` and commands volts; the policy's observation is
   ``[cos θ, sin θ, cos α, sin α, θ̇, α̇]``.
 - ``gym`` (``pendulum``, ``inverted-pendulum``): a gymnasium environment, run as it is, batched
-  through gymnasium's vector API (:mod:`ctrlbox.tasks.vector`); a controller sees the
-  environment's observation and commands its action, and the policy's observation is that same
-  observation. There is no ``sim``/``hw`` target: the environment is the plant.
+  through gymnasium's vector API by the same loop on the ``gymnasium`` target
+  (:mod:`ctrlbox.targets.gym`); a controller sees the environment's observation and commands its
+  action, and the policy's observation is that same observation. The environment is the plant:
+  it rewards and ends its episodes itself.
 """
 
 from __future__ import annotations
@@ -23,6 +24,12 @@ import numpy as np
 from ctrlbox import values
 
 KINDS = ("furuta", "gym")
+
+
+def episode_seed(seed: int | None, index: int) -> int:
+    """The reset seed of episode ``index`` of a gym task's run seeded ``seed`` (None counts as
+    0): an episode's start depends on neither the batch size nor the other episodes."""
+    return int(np.random.SeedSequence([0 if seed is None else seed, index]).generate_state(1)[0])
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -91,6 +98,14 @@ class Task:
     @property
     def is_gym(self) -> bool:
         return self.kind == "gym"
+
+    def starts(self, seed: int | None, episodes: int) -> np.ndarray:
+        """Where the episodes of a run seeded ``seed`` start: a ``furuta`` task's states
+        (episodes, 4) from its start distribution; a ``gym`` task's reset seeds (episodes, 1),
+        episode ``i``'s from :func:`episode_seed`, which its environment draws its start from."""
+        if self.sample_start is not None:
+            return self.sample_start(np.random.default_rng(seed), episodes)
+        return np.array([[episode_seed(seed, i)] for i in range(episodes)], dtype=np.int64)
 
     def observation(self, x: np.ndarray) -> np.ndarray:
         """The policy's observation (B, obs_dim) or (obs_dim,), float32, of controller inputs."""

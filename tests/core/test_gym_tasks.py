@@ -13,9 +13,10 @@ from clitools import ctrlbox
 from gymnasium.utils.env_checker import check_env
 
 from ctrlbox.controllers import ControlContext, ControllerError
+from ctrlbox.loop import simulate
 from ctrlbox.registry import make_controller
 from ctrlbox.tasks import TASKS, get_task
-from ctrlbox.tasks.vector import episode_seed, run_vector
+from ctrlbox.tasks.task import episode_seed
 
 GYM = ["pendulum", "inverted-pendulum"]
 
@@ -62,12 +63,16 @@ def test_a_vector_run_is_the_environment_stepped_one_by_one(task):
     # A plain gym.make environment, no vector API, reset with the episode's seed and given the
     # episode's actions, goes through the same observations and rewards, and ends where it did.
     spec = get_task(task)
-    result = run_vector(expert(task), spec, episodes=3, seed=7, batch_size=2)
+    result = simulate(expert(task), spec, episodes=3, seed=7, batch_size=2)
     env = gym.make(spec.env_id)
     for i, episode in enumerate(result.episodes):
         obs, _ = env.reset(seed=episode_seed(7, i))
         rewards, observations, done = [], [obs], False
-        for u in episode.actions:
+        # What the environment got: the controller's action clipped to the action space.
+        assert np.array_equal(
+            episode.applied, np.clip(episode.actions, -spec.max_action, spec.max_action)
+        )
+        for u in episode.applied:
             assert not done
             assert abs(u) <= spec.max_action
             obs, r, terminated, truncated, _ = env.step(np.array([u], dtype=np.float32))
@@ -82,8 +87,8 @@ def test_a_vector_run_is_the_environment_stepped_one_by_one(task):
 
 def test_episodes_do_not_depend_on_the_batch_size():
     spec = get_task("pendulum")
-    one = run_vector(expert("pendulum"), spec, episodes=4, seed=3, batch_size=1)
-    four = run_vector(expert("pendulum"), spec, episodes=4, seed=3, batch_size=4)
+    one = simulate(expert("pendulum"), spec, episodes=4, seed=3, batch_size=1)
+    four = simulate(expert("pendulum"), spec, episodes=4, seed=3, batch_size=4)
     assert np.array_equal(one.returns, four.returns)
     assert len(set(one.returns.round(6))) == 4  # four different starts
 
@@ -100,7 +105,7 @@ def test_a_terminated_episode_stops_there():
         def __call__(self, x, reward=None):
             return np.full(len(x), 3.0)
 
-    result = run_vector(Push(), get_task("inverted-pendulum"), episodes=3, seed=0)
+    result = simulate(Push(), get_task("inverted-pendulum"), episodes=3, seed=0)
     for episode in result.episodes:
         assert episode.terminated and 1 < episode.steps < 100
         assert episode.episode_return == episode.steps - 1
@@ -108,14 +113,14 @@ def test_a_terminated_episode_stops_there():
 
 
 def test_pendulum_expert_reaches_minus_200_over_30_episodes():
-    returns = run_vector(expert("pendulum"), get_task("pendulum"), episodes=30, seed=0).returns
+    returns = simulate(expert("pendulum"), get_task("pendulum"), episodes=30, seed=0).returns
     assert returns.mean() >= -200.0, returns
     assert returns.mean() == pytest.approx(-152.31, abs=0.01)  # the README's number
 
 
 def test_inverted_pendulum_expert_holds_every_episode_1000_steps():
     spec = get_task("inverted-pendulum")
-    returns = run_vector(expert("inverted-pendulum"), spec, episodes=30, seed=0).returns
+    returns = simulate(expert("inverted-pendulum"), spec, episodes=30, seed=0).returns
     assert np.all(returns == 1000.0), returns
 
 
@@ -194,7 +199,7 @@ def test_eval_runs_a_gym_task_and_refuses_furuta_options():
     [
         (["-c", "lqr", "--task", "pendulum"], "'lqr' runs on swingup, stabilize, not on"),
         (["-c", "energy+lqr", "--task", "pendulum"], "a handover pair (energy+lqr) runs on"),
-        (["-c", "pendulum-energy", "--task", "swingup"], "runs on task pendulum, not on"),
+        (["-c", "pendulum-energy", "--task", "swingup"], "runs on pendulum, not on 'swingup'"),
         (["-c", "invpend-lqr", "--task", "pendulum"], "pendulum's experts: pendulum-energy"),
     ],
 )

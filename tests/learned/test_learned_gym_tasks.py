@@ -11,9 +11,10 @@ from ctrlbox.controllers import ControlContext, ControllerError
 from ctrlbox.learned.collect import collect_classical
 from ctrlbox.learned.datasets import dataset_info, load_episodes, write_dataset
 from ctrlbox.learned.episodes import episode_from_result
+from ctrlbox.loop import simulate
 from ctrlbox.registry import make_controller
 from ctrlbox.tasks import get_task
-from ctrlbox.tasks.vector import episode_seed, run_vector
+from ctrlbox.tasks.task import episode_seed
 
 GYM = ["pendulum", "inverted-pendulum"]
 TINY = {"hidden": 16, "n_layer": 1, "K": 4}
@@ -141,7 +142,7 @@ def test_a_tiny_training_evaluates_on_the_task(task, model, tmp_path):
     # The same policy through the vector run: episodes as long as the task allows.
     ctx = ControlContext(None, spec.dt, task)
     policy = make_controller(model, ctx, checkpoint=str(tmp_path / "run"))
-    result = run_vector(policy, spec, 3, seed=0)
+    result = simulate(policy, spec, 3, seed=0)
     np.testing.assert_allclose(result.returns, returns)
     for ep in result.episodes:
         assert ep.steps == spec.horizon or (ep.terminated and ep.steps < spec.horizon)
