@@ -128,7 +128,9 @@ def test_a_training_state_that_is_a_device_is_refused(ckpt):
         (lambda i: i["meta"].update(target_return="high"), "`meta.target_return` is 'high'"),
         (lambda i: i.update(weights_sha256="abc"), "`weights_sha256` is 'abc', not a SHA-256"),
         (lambda i: i["config"].update(state_dim=4), "state_dim 4 is not meta.obs_dim 6"),
-        (lambda i: i["config"].update(hidden=10**9), "asks for a bc model of"),
+        (lambda i: i["config"].update(hidden=10**9), "hidden must be in [1, 65536], got 1e+09"),
+        # Each size in its range, together too large to build:
+        (lambda i: i["config"].update(hidden=65536, n_layer=256), "asks for a bc model of"),
         (lambda i: i["config"].update(hidden="wide"), "has an invalid bc config"),
         (lambda i: i.pop("weights_sha256"), "lacks weights_sha256"),
     ],
