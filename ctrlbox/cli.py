@@ -18,6 +18,7 @@ from ctrlbox.cli_output import (
     exit_on_sigterm,
     fail,
     make_console,
+    parse_flags,
     parse_kv,
     print_summary,
     progress_bar,
@@ -58,8 +59,14 @@ def _top(
     pass
 
 
-@app.command()
+@app.command(
+    context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
+    epilog="Each target's options are flags of run too, e.g. --sensor-model --sensor-noise 0.5 "
+    "(sim), --port /dev/ttyACM0 --stale-periods 25 (hw): `ctrlbox controllers` lists every "
+    "target's.",
+)
 def run(
+    ctx: typer.Context,
     controller: Annotated[
         str, typer.Option("--controller", "-c", help="Controller name (see `ctrlbox controllers`).")
     ],
@@ -111,19 +118,6 @@ def run(
     backend: Annotated[
         str, typer.Option(help="Plant evaluation: auto (compiled C if a compiler is found), c, vm.")
     ] = "auto",
-    sensor_model: Annotated[
-        bool, typer.Option(help="Simulate encoders (2048 counts/rev) and estimate the state.")
-    ] = False,
-    sensor_noise: Annotated[
-        float, typer.Option(min=0.0, help="Encoder noise, counts (with --sensor-model).")
-    ] = 0.0,
-    sensor_latency: Annotated[
-        int,
-        typer.Option(min=0, help="Measurement delay, control periods (with --sensor-model)."),
-    ] = 1,
-    estimator: Annotated[
-        str, typer.Option(help="State estimator with --sensor-model: kalman or diff.")
-    ] = "kalman",
     realtime: Annotated[bool, typer.Option(help="Pace the loop in real time (250 Hz).")] = False,
     duration: Annotated[
         float | None, typer.Option(min=0.004, help="Seconds per episode (default: the task's 6 s).")
@@ -138,16 +132,12 @@ def run(
     expert: Annotated[
         str, typer.Option(help="Expert of --takeover-after (a controller, or A+B handover).")
     ] = "energy+lqr",
-    port: Annotated[
-        str | None, typer.Option(help="Serial port of the rig (--target hw), e.g. /dev/ttyACM0.")
-    ] = None,
-    baud: Annotated[int, typer.Option(min=1, help="Baud rate of the serial port.")] = 921600,
     target_option: Annotated[
         list[str] | None,
         typer.Option(
             "--target-option",
-            help="Target option KEY=VALUE (repeatable); --target hw: zero=rest|device, "
-            "arm_limit=RAD, tlog=PATH|auto|none, ... (a wrong key lists them all).",
+            help="Target option KEY=VALUE (repeatable), the same as the target's flag "
+            "(--KEY VALUE), e.g. stale_periods=25 (a wrong key lists them all).",
         ),
     ] = None,
     record: Annotated[
@@ -169,17 +159,13 @@ def run(
     from ctrlbox.model import FurutaModel, FurutaParams
     from ctrlbox.registry import make_controller, target_class
     from ctrlbox.results import EpisodeResult
-    from ctrlbox.targets.base import SensorModel, TargetConfig, TargetError
+    from ctrlbox.targets.base import TargetConfig, TargetError
     from ctrlbox.tasks import check_controller, get_task
     from ctrlbox.tasks.furuta import start_region
 
     # Every number checked where it is parsed (typer's ranges let NaN and infinity through).
     angle_rule = values.rule_of(HandoverOptions, "handover_angle")
     check_number(handover_angle, "--handover-angle", rule=angle_rule)
-    check_number(sensor_noise, "--sensor-noise", rule=values.rule_of(SensorModel, "noise_counts"))
-    check_number(
-        sensor_latency, "--sensor-latency", rule=values.rule_of(SensorModel, "latency_steps")
-    )
     check_number(duration, "--duration", 0.0, low_open=True)
     check_number(takeover_after, "--takeover-after", 0.0)
     check_number(target_return, "--target-return")
@@ -189,7 +175,8 @@ def run(
             "--target": target not in (None, "gymnasium"),
             "--handover": handover is not None,
             "--takeover-after": takeover_after is not None,
-            "--sensor-model": sensor_model,
+            # a Furuta target's options (--sensor-model, --port): the extra arguments
+            " ".join(a for a in ctx.args if a.startswith("--")) or "-": bool(ctx.args),
             "--realtime": realtime,
             "--record/--spawn": record is not None or spawn,
             "--params/--integrator/--backend": (params, integrator, backend)
@@ -205,12 +192,22 @@ def run(
     target = target or ("gymnasium" if task_spec.is_gym else "sim")
     if record is not None and record.suffix != ".rrd":
         fail(f"--record needs a .rrd path, got {record}")
-    if (sensor_noise or sensor_latency != 1 or estimator != "kalman") and not sensor_model:
-        fail("--sensor-noise, --sensor-latency and --estimator need --sensor-model")
     if handover is None and handover_angle != 20.0:
         fail("--handover-angle needs --handover (e.g. --handover lqr)")
     try:
         tgt_cls = target_class(target)
+        # Each target declares and checks its own options (an Options dataclass, as controllers
+        # do): its fields are flags of this command (--port, --sensor-model) and KEY=VALUE pairs
+        # of --target-option; the core knows none of them. Checked now, before any work.
+        target_record = getattr(tgt_cls, "Options", None)
+        flags = parse_flags(ctx.args, target_record, f"target {target!r}")
+        target_options: dict = {**flags, **parse_kv(target_option, "--target-option")}
+
+        def label(key: str) -> str:
+            flag = "--" + key.replace("_", "-")
+            return flag if key in flags else f"--target-option {key} (target {target!r})"
+
+        values.parse(target_record, target_options, target, what="target", label=label)
         # A paced target (a rig) runs one episode at a time, as it comes.
         if getattr(tgt_cls, "paced", False) and batch_size > 1:
             fail(f"--batch-size > 1 runs on simulated targets, not on {target!r}")
@@ -244,35 +241,13 @@ def run(
             ctrl = TimedHandover(make_controller(expert, ctx), ctrl, steps)
             name = f"{expert}→{name}@{takeover_after:g}s"
         _warn_stabilizer_start(task_spec.name, expert if takeover_after is not None else controller)
-        sensor = None
-        if sensor_model:
-            from ctrlbox.estimators import ESTIMATORS
-
-            if estimator not in ESTIMATORS:
-                fail(f"unknown estimator {estimator!r}; valid estimators: {', '.join(ESTIMATORS)}")
-            sensor = SensorModel(
-                counts_per_rev=plant.params.encoder_counts,
-                noise_counts=sensor_noise,
-                latency_steps=sensor_latency,
-                estimator=estimator,
-            )
-        # Each target declares and checks its own options (an Options dataclass, as controllers
-        # do): the core knows none of them.
-        target_options = parse_kv(target_option, "--target-option")
         if realtime or getattr(tgt_cls, "paced", False):  # too slow for the period: now, not late
             for note in fit_realtime(ctrl, task_spec.dt):
                 err_console.print(note, highlight=False, soft_wrap=True)
         tgt = tgt_cls(
             plant,
             task_spec.dt,
-            TargetConfig(
-                sensor_model=sensor,
-                seed=seed,
-                port=port,
-                baud=baud,
-                options=target_options,
-                task=task_spec.name,
-            ),
+            TargetConfig(seed=seed, options=target_options, task=task_spec.name),
         )
         # A target that starts where it is (a rig) checks the pose against the task's start
         # region, unless something swings up first (a handover's swing-up, --takeover-after).

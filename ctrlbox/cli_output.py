@@ -67,6 +67,50 @@ def check_number(
         fail(str(exc))
 
 
+def flag_names(record: type) -> list[str]:
+    """The command-line flags of an option record's fields: ``--sensor-noise`` for
+    ``sensor_noise``."""
+    import dataclasses
+
+    return ["--" + f.name.replace("_", "-") for f in dataclasses.fields(record)]
+
+
+def parse_flags(args: list[str], record: type | None, owner: str) -> dict[str, str]:
+    """The flags in ``args`` that set fields of ``record`` (``--name VALUE``, ``--name=VALUE``; a
+    boolean field also ``--name`` and ``--no-name``) as ``{field: text}``, for
+    :func:`ctrlbox.values.parse`. Anything else fails in one line that lists the valid flags."""
+    import dataclasses
+
+    fields = {f.name: f for f in dataclasses.fields(record)} if record else {}
+    valid = ", ".join(flag_names(record)) if record else "none"
+    out: dict[str, str] = {}
+    i = 0
+    while i < len(args):
+        token = args[i]
+        name, sep, value = token.partition("=")
+        key = name[2:].replace("-", "_") if name.startswith("--") else ""
+        negated = key.startswith("no_") and key[3:] in fields
+        if negated:
+            key = key[3:]
+        if key not in fields:
+            fail(
+                f"no such option {name!r}: not an option of `ctrlbox run` (see --help) nor of "
+                f"{owner} (its options: {valid})"
+            )
+        is_bool = isinstance(fields[key].default, bool)
+        if negated or (is_bool and not sep):
+            out[key] = "false" if negated else "true"
+        elif sep:
+            out[key] = value
+        elif i + 1 < len(args):
+            i += 1
+            out[key] = args[i]
+        else:
+            fail(f"{name} needs a value")
+        i += 1
+    return out
+
+
 def parse_kv(items: list[str] | None, flag: str) -> dict[str, str]:
     out: dict[str, str] = {}
     for item in items or []:

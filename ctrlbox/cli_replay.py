@@ -14,7 +14,8 @@ REPLAYER_GROUP = "ctrlbox.replayers"
 
 
 def controllers() -> None:
-    """List the registered controllers (built in and from plugins).
+    """List the registered controllers and targets (built in and from plugins), with each
+    target's options.
 
     Example: ctrlbox controllers
     """
@@ -38,6 +39,21 @@ def controllers() -> None:
         "Compose a swing-up and a stabilizer with --handover, e.g. "
         "`ctrlbox run -c energy --handover lqr`."
     )
+    from ctrlbox.cli_output import flag_names
+    from ctrlbox.registry import TARGET_GROUP
+
+    targets = Table(title="targets (entry-point group ctrlbox.targets): ctrlbox run --target NAME")
+    targets.add_column("name")
+    targets.add_column("provided by")
+    targets.add_column("its options (flags of ctrlbox run)")
+    for name, ep in _entries(TARGET_GROUP).items():
+        try:
+            record = getattr(ep.load(), "Options", None)
+            flags = ", ".join(flag_names(record)) if record else "none"
+        except Exception as exc:  # a broken plugin must not hide the others
+            flags = f"[red]cannot load: {exc}[/]"
+        targets.add_row(name, ep.value.split(":")[0], flags)
+    console.print(targets)
 
 
 def replay(

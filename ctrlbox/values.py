@@ -169,12 +169,14 @@ def parse(
     owner: str,
     what: str = "controller",
     error: type[BadValueError] = BadValueError,
+    label: Any = None,
 ) -> Any:
     """Build ``record_cls`` from keyword values, converting strings (see :func:`convert`).
 
     Unknown keys raise ``error`` listing the valid ones; so does a value that breaks its field's
     rule, and whatever the record's own ``__post_init__`` refuses. ``what`` and ``owner`` name the
-    record in messages (``option 'R' of controller 'lqr' must be > 0, got 0``).
+    record in messages (``option 'R' of controller 'lqr' must be > 0, got 0``); ``label(key)``,
+    where given, names a value instead (a command line's flag: ``--sensor-noise``).
     """
     if not dataclasses.is_dataclass(record_cls):
         if raw:
@@ -186,7 +188,7 @@ def parse(
         if key not in fields:
             valid = ", ".join(fields) or "none"
             raise error(f"unknown option {key!r} for {what} {owner!r}; valid options: {valid}")
-        name = f"option {key!r} of {what} {owner!r}"
+        name = label(key) if label else f"option {key!r} of {what} {owner!r}"
         try:
             default = _default(fields[key])
             values[key] = convert(value, default, name)

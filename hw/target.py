@@ -71,8 +71,12 @@ def stale_limit(periods: int, dt: float, watchdog_ms: float) -> int:
 
 @dataclass(frozen=True)
 class HwOptions(values.Checked):
-    """Options of the ``hw`` target: ``ctrlbox run --target hw --target-option KEY=VALUE``.
+    """Options of the ``hw`` target: ``ctrlbox run --target hw --port PORT --KEY VALUE`` (each
+    field a flag of ``run``; ``--target-option KEY=VALUE`` too).
 
+    port : serial port of the rig, e.g. ``/dev/ttyACM0`` (or the link path of ``ctrlbox
+        emulate``); required.
+    baud : baud rate of the serial port.
     tlog : write every message in and out to this ``.tlog``; ``auto`` (the default):
         ``ctrlbox-<time>.tlog`` in the working folder; ``none``: no log.
     zero : ``rest`` (zero at rest: arm centred, pendulum hanging) or ``device`` (use the counts).
@@ -92,6 +96,8 @@ class HwOptions(values.Checked):
         ticks (its 50 ms watchdog then tripped late in tests/hw's watchdog test).
     """
 
+    port: str = ""
+    baud: int = values.field(921600, 1, 100_000_000)
     tlog: str = "auto"
     zero: str = values.field("rest", choices=("rest", "device"))
     arm_limit: float = values.field(1.8, 0.0, math.pi, low_open=True)
@@ -124,24 +130,24 @@ class HwTarget:
 
     def __init__(self, model: FurutaModel, dt: float, config: TargetConfig | None = None) -> None:
         config = config or TargetConfig()
-        if not config.port:
+        # A values.BadValueError is a ValueError: the CLI's "bad input" path, exit 2.
+        self.options = values.parse(HwOptions, config.options, self.name, what="target")
+        if not self.options.port:
             raise ValueError(
                 "the hw target needs a serial port: --port /dev/ttyACM0 (or the "
                 "link path of `ctrlbox emulate`)"
             )
-        # A values.BadValueError is a ValueError: the CLI's "bad input" path, exit 2.
-        self.options = values.parse(HwOptions, config.options, self.name, what="target")
         tlog = self.options.tlog
         if tlog == "auto":
             tlog = time.strftime("ctrlbox-%Y%m%d-%H%M%S.tlog")
         self.tlog_path = None if tlog.lower() in ("", "none") else tlog
         self.model = model
         self.dt = float(dt)
-        self.port = config.port
+        self.port = self.options.port
         self.voltage_limit = min(config.voltage_limit, model.params.voltage_limit)
         self.hw = HwStats()
         try:
-            self.link = Link.open(config.port, config.baud, tlog=self.tlog_path)
+            self.link = Link.open(self.port, self.options.baud, tlog=self.tlog_path)
         except ConnectionError as exc:
             raise TargetError(str(exc)) from exc
         except FileExistsError as exc:

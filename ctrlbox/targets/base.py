@@ -69,7 +69,6 @@ class TargetConfig:
     sensor_model : simulated encoders and estimator (``sim``); None means the controller sees the
         true state.
     seed : seed of the target's own randomness (sensor noise).
-    port, baud : serial port and baud rate (``hw``).
     voltage_limit : clamp of the motor command, V.
     options : target-specific extras (name → value) from plugins.
     task : the task's name (the ``gymnasium`` target runs that task's environments).
@@ -77,8 +76,6 @@ class TargetConfig:
 
     sensor_model: SensorModel | None = None
     seed: int | None = None
-    port: str | None = None
-    baud: int = 921600
     voltage_limit: float = 5.0
     options: dict = field(default_factory=dict)
     task: str | None = None

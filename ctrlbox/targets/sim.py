@@ -3,12 +3,45 @@
 from __future__ import annotations
 
 from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 
+from ctrlbox import values
+from ctrlbox.estimators import ESTIMATORS
 from ctrlbox.model import FurutaModel
-from ctrlbox.targets.base import TargetConfig
+from ctrlbox.targets.base import SensorModel, TargetConfig
 from ctrlbox.targets.safety import soft_arm_limit
+
+
+@dataclass(frozen=True)
+class SimOptions(values.Checked):
+    """Options of the ``sim`` target: ``ctrlbox run --sensor-model --sensor-noise 0.5`` (each
+    field a flag of ``run``; ``--target-option KEY=VALUE`` too).
+
+    sensor_model : simulate the encoders (the plant's counts per revolution) and estimate the
+        state from them; without it the controller sees the true state.
+    sensor_noise : encoder noise, counts (standard deviation, before quantization).
+    sensor_latency : measurement delay, control periods.
+    estimator : state estimator of the sensor model: kalman or diff.
+    """
+
+    sensor_model: bool = False
+    sensor_noise: float = values.field(0.0, 0.0, 1e6)
+    sensor_latency: int = values.field(1, 0, 1000)  # a delay line of that many states
+    estimator: str = values.field("kalman", choices=tuple(ESTIMATORS))
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        defaults = SimOptions.__dataclass_fields__
+        changed = [
+            f"--{name.replace('_', '-')}"
+            for name in ("sensor_noise", "sensor_latency", "estimator")
+            if getattr(self, name) != defaults[name].default
+        ]
+        if changed and not self.sensor_model:
+            verb = "needs" if len(changed) == 1 else "need"
+            raise values.BadValueError(f"{', '.join(changed)} {verb} --sensor-model")
 
 
 class SimTarget:
@@ -22,16 +55,21 @@ class SimTarget:
 
     name = "sim"
     paced = False
+    Options = SimOptions
 
     def __init__(self, model: FurutaModel, dt: float, config: TargetConfig | None = None) -> None:
         self.model = model
         self.dt = float(dt)
         self.config = config or TargetConfig()
-        if self.config.options:
-            raise ValueError(
-                f"the sim target takes no target options, got {sorted(self.config.options)}"
-            )
+        self.options = values.parse(SimOptions, self.config.options, self.name, what="target")
         self.sensor = self.config.sensor_model
+        if self.options.sensor_model:
+            self.sensor = SensorModel(
+                counts_per_rev=model.params.encoder_counts,
+                noise_counts=self.options.sensor_noise,
+                latency_steps=self.options.sensor_latency,
+                estimator=self.options.estimator,
+            )
         self.voltage_limit = min(self.config.voltage_limit, model.params.voltage_limit)
         self._rng = np.random.default_rng(self.config.seed)
         self.x = np.zeros((1, 4))

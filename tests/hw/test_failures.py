@@ -50,7 +50,9 @@ def test_a_link_lost_under_a_write_is_a_clean_stop(emulator):
 
     model = FurutaModel()
     task = get_task("stabilize")
-    config = TargetConfig(port=str(emulator.link_path), options={"zero": "device", "tlog": "none"})
+    config = TargetConfig(
+        options={"port": str(emulator.link_path), "zero": "device", "tlog": "none"}
+    )
     target = HwTarget(model, task.dt, config)
     stream = target.link.stream
     real_write, writes = stream.write, [0]

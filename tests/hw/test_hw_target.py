@@ -332,7 +332,7 @@ def test_the_state_filter_takes_the_encoder_resolution_the_device_reports(emulat
 
     options = {"zero": "device", "tlog": "none"}
     target = HwTarget(
-        FurutaModel(), 1 / 250, TargetConfig(port=str(emulator.link_path), options=options)
+        FurutaModel(), 1 / 250, TargetConfig(options={"port": str(emulator.link_path), **options})
     )
     try:
         x = target.reset(np.zeros((1, 4)))
@@ -353,7 +353,7 @@ def test_a_device_of_another_protocol_version_is_refused_in_one_line(emulator, m
 
     monkeypatch.setattr(hw_target, "PROTOCOL_VERSION", 2)
     options = {"zero": "device", "tlog": "none"}
-    config = TargetConfig(port=str(emulator.link_path), options=options)
+    config = TargetConfig(options={"port": str(emulator.link_path), **options})
     with pytest.raises(hw_target.TargetError) as refused:
         hw_target.HwTarget(FurutaModel(), 1 / 250, config).close()
     message = str(refused.value)
@@ -395,7 +395,7 @@ def test_the_termination_box_is_checked_once_a_step(emulator, monkeypatch):
 
     options = {"zero": "device", "tlog": "none"}
     target = hw_target.HwTarget(
-        FurutaModel(), 1 / 250, TargetConfig(port=str(emulator.link_path), options=options)
+        FurutaModel(), 1 / 250, TargetConfig(options={"port": str(emulator.link_path), **options})
     )
     try:
         result = loop.run(target, Zero(), task, loop.LoopConfig(horizon=50))

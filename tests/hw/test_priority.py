@@ -31,8 +31,8 @@ class Scheduler:
 
 def _target(emulator, **options):
     config = {"zero": "device", "tlog": "none", **{k: str(v) for k, v in options.items()}}
-    return HwTarget(FurutaModel(), 1 / 250, TargetConfig(port=str(emulator.link_path),
-                                                          options=config))  # fmt: skip
+    config["port"] = str(emulator.link_path)
+    return HwTarget(FurutaModel(), 1 / 250, TargetConfig(options=config))
 
 
 @pytest.mark.emulator_args("--initial", "upright")
