@@ -163,6 +163,7 @@ def run(
     from ctrlbox.tasks import check_controller, get_task
     from ctrlbox.tasks.furuta import start_region
 
+    extra = list(ctx.args) if ctx is not None else []  # the target's flags (--port, ...)
     # Every number checked where it is parsed (typer's ranges let NaN and infinity through).
     angle_rule = values.rule_of(HandoverOptions, "handover_angle")
     check_number(handover_angle, "--handover-angle", rule=angle_rule)
@@ -176,7 +177,7 @@ def run(
             "--handover": handover is not None,
             "--takeover-after": takeover_after is not None,
             # a Furuta target's options (--sensor-model, --port): the extra arguments
-            " ".join(a for a in ctx.args if a.startswith("--")) or "-": bool(ctx.args),
+            " ".join(a for a in extra if a.startswith("--")) or "-": bool(extra),
             "--realtime": realtime,
             "--record/--spawn": record is not None or spawn,
             "--params/--integrator/--backend": (params, integrator, backend)
@@ -200,7 +201,7 @@ def run(
         # do): its fields are flags of this command (--port, --sensor-model) and KEY=VALUE pairs
         # of --target-option; the core knows none of them. Checked now, before any work.
         target_record = getattr(tgt_cls, "Options", None)
-        flags = parse_flags(ctx.args, target_record, f"target {target!r}")
+        flags = parse_flags(extra, target_record, f"target {target!r}")
         target_options: dict = {**flags, **parse_kv(target_option, "--target-option")}
 
         def label(key: str) -> str:
@@ -385,6 +386,7 @@ def evaluate(
     Example: ctrlbox eval --controller dlstm --checkpoint runs/dlstm --task stabilize --json
     """
     run(
+        None,  # no extra arguments: eval's target is the task's simulated one, without options
         controller=controller,
         task=task,
         handover=handover,

@@ -94,8 +94,8 @@ def parse_flags(args: list[str], record: type | None, owner: str) -> dict[str, s
             key = key[3:]
         if key not in fields:
             fail(
-                f"no such option {name!r}: not an option of `ctrlbox run` (see --help) nor of "
-                f"{owner} (its options: {valid})"
+                f"no such option {name!r}: not an option of {owner} (its options: {valid}) nor "
+                "of the command (see 'ctrlbox run --help')"
             )
         is_bool = isinstance(fields[key].default, bool)
         if negated or (is_bool and not sep):

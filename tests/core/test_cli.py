@@ -72,7 +72,10 @@ def test_run_prints_a_summary_table():
         (["-c", "lqr", "--handover-angle", "30"], "needs --handover"),
         (["-c", "lqr", "--record", "run.txt"], ".rrd"),
         (["-c", "lqr", "--params", "qube"], "valid presets: paper, quanser"),
-        (["-c", "lqr", "--sensor-model", "--estimator", "magic"], "valid estimators"),
+        (
+            ["-c", "lqr", "--sensor-model", "--estimator", "magic"],
+            "--estimator must be one of kalman, diff",
+        ),
     ],
 )
 def test_bad_input_exits_2_with_a_clear_message(args, message):

@@ -63,7 +63,8 @@ def test_runs_too_large_for_memory_are_refused_up_front_with_the_limit(args, mes
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--target-option", "zero=device"], "the sim target takes no target options"),
+        (["--target-option", "zero=device"], "unknown option 'zero' for target 'sim'; valid "),
+        (["--zero", "device"], "no such option '--zero': not an option of target 'sim'"),
         (["--target-option", "zero"], "--target-option expects KEY=VALUE"),
     ],
 )
@@ -217,7 +218,8 @@ def test_replay_screenshot_renders_the_laid_out_recording_headless(recording, tm
 @pytest.mark.parametrize(
     ("args", "says"),
     [
-        (("run", "--bogus"), "No such option: --bogus"),
+        (("run", "-c", "lqr", "--bogus"), "no such option '--bogus'"),
+        (("eval", "--bogus"), "No such option: --bogus"),
         (("run", "--episodes", "x"), "Invalid value for '--episodes'"),
         (("grid", "run", "experiments/paper.toml", "--workers", "0"), "'--workers'"),
         (("grid", "run"), "Missing argument 'file'"),

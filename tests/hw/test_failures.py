@@ -214,10 +214,10 @@ def test_a_stale_link_is_taken_over(tmp_path):
 @pytest.mark.parametrize(
     ("option", "message"),
     [
-        ("arm_limit=-1", "option 'arm_limit' of target 'hw' must be in (0, 3.14159], got -1"),
-        ("arm_limit=nan", "option 'arm_limit' of target 'hw' must be a finite number"),
-        ("zero=sideways", "option 'zero' of target 'hw' must be one of rest, device"),
-        ("speed=3", "valid options: tlog, zero, arm_limit, stale_periods"),
+        ("arm_limit=-1", "--target-option arm_limit (target 'hw') must be in (0, 3.14159], got -1"),
+        ("arm_limit=nan", "--target-option arm_limit (target 'hw') must be a finite number"),
+        ("zero=sideways", "--target-option zero (target 'hw') must be one of rest, device"),
+        ("speed=3", "valid options: port, baud, tlog, zero, arm_limit, stale_periods"),
     ],
 )
 def test_hw_options_are_checked_before_the_port_is_opened(tmp_path, option, message):
@@ -225,6 +225,25 @@ def test_hw_options_are_checked_before_the_port_is_opened(tmp_path, option, mess
         "run", "-c", "lqr", "--target", "hw", "--port", str(tmp_path / "none"),
         "--target-option", option,
     )  # fmt: skip
+    assert p.returncode == 2, p.stderr
+    assert message in one_line_error(p.stderr)
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--arm-limit", "-1"], "--arm-limit must be in (0, 3.14159], got -1"),
+        (["--stale-periods=0"], "--stale-periods must be in [1, 1000], got 0"),
+        (["--zero", "sideways"], "--zero must be one of rest, device, got 'sideways'"),
+        (["--speed", "3"], "no such option '--speed': not an option of target 'hw'"),
+        (["--sensor-model"], "(its options: --port, --baud, --tlog, --zero, --arm-limit"),
+        (["--stale-periods"], "--stale-periods needs a value"),
+    ],
+)
+def test_the_hw_targets_options_are_flags_of_run_checked_before_the_port_is_opened(
+    tmp_path, flags, message
+):
+    p = ctrlbox("run", "-c", "lqr", "--target", "hw", "--port", str(tmp_path / "none"), *flags)
     assert p.returncode == 2, p.stderr
     assert message in one_line_error(p.stderr)
 

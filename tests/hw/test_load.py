@@ -189,9 +189,16 @@ def test_a_slow_controller_on_the_rig_warns_in_the_summary_and_the_json(emulator
     from typer.testing import CliRunner
 
     import ctrlbox.registry
+    import ctrlbox.tasks
     from ctrlbox.cli import app
 
     real = ctrlbox.registry.make_controller
+    real_check = ctrlbox.tasks.check_controller
+    monkeypatch.setattr(
+        ctrlbox.tasks,
+        "check_controller",
+        lambda name, task: None if name == "sleepy" else real_check(name, task),
+    )
     monkeypatch.setattr(
         ctrlbox.registry,
         "make_controller",
