@@ -112,7 +112,11 @@ def run(
         int, typer.Option(min=1, help="Episodes simulated in parallel (sim only).")
     ] = 1,
     params: Annotated[
-        str, typer.Option(help="Plant parameter preset: paper or quanser.")
+        str,
+        typer.Option(
+            help="Plant parameters: a preset (paper, quanser) or a TOML file of them "
+            "(rig.toml: Mp = 0.030, ...)."
+        ),
     ] = "paper",
     integrator: Annotated[str, typer.Option(help="Plant integrator: rk4 or euler.")] = "rk4",
     backend: Annotated[

@@ -70,9 +70,13 @@ def emulate(
     voltage_limit: Annotated[
         float, typer.Option(help="The device clamps commands to +-this, V.")
     ] = 5.0,
-    params: Annotated[str, typer.Option(help="Plant parameter preset: paper or quanser.")] = (
-        "paper"
-    ),
+    params: Annotated[
+        str,
+        typer.Option(
+            help="Plant parameters: a preset (paper, quanser) or a TOML file of them "
+            "(rig.toml: Mp = 0.030, ...)."
+        ),
+    ] = ("paper"),
     counts_per_rev: Annotated[
         int,
         typer.Option(

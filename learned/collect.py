@@ -90,7 +90,12 @@ def rollout(
     label: str = "episodes",
 ) -> list[EpisodeResult]:
     """``episodes`` episodes of ``controller`` on ``task``, ``batch_size`` at a time: on the
-    simulated plant (Furuta tasks) or the task's gymnasium environments (gym tasks)."""
+    simulated plant (Furuta tasks) or the task's gymnasium environments (gym tasks).
+
+    A gym task's episodes hold as their actions what the environments got: the controller's
+    actions clipped to the action space (a dataset's actions are valid actions of its
+    environment); a Furuta task's hold the controller's commands (``applied`` has what the motor
+    got after the soft arm limit)."""
     spec = get_task(task)
     batch = min(batch_size, episodes)
     with progress_bar(label, episodes, show_progress) as set_done:
@@ -99,6 +104,8 @@ def rollout(
         )
     if result.stop_reason:
         raise RuntimeError(f"collection stopped: {result.stop_reason}")
+    if spec.is_gym:
+        return [dataclasses.replace(ep, actions=ep.applied.copy()) for ep in result.episodes]
     return result.episodes
 
 

@@ -52,3 +52,13 @@ def read_until(proc: subprocess.Popen, pattern: str, timeout: float) -> tuple[st
         elif proc.poll() is not None:
             break
     return None, seen
+
+
+def one_line_error(result: subprocess.CompletedProcess | str) -> str:
+    """The one ``error:`` line of a command's stderr (a result or the text), asserting there is
+    exactly one and no traceback."""
+    stderr = result if isinstance(result, str) else result.stderr
+    assert "Traceback" not in stderr, stderr
+    errors = [line for line in stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, stderr
+    return errors[0]

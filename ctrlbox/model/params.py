@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+import re
 from dataclasses import dataclass
+from pathlib import Path
 from typing import ClassVar
 
 from ctrlbox import values
+
+# The most a parameter file may hold (a few dozen lines are all it needs).
+MAX_PARAMS_BYTES = 64 * 1024
 
 
 def _positive(default: float | None) -> float:
@@ -62,11 +68,74 @@ class FurutaParams(values.Checked):
         super().__post_init__()
 
     @classmethod
-    def preset(cls, name: str) -> FurutaParams:
-        """Return a named preset (``paper`` is the default, ``quanser`` has Quanser's damping)."""
-        if name not in cls.PRESETS:
-            raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(cls.PRESETS)}")
-        return cls(**cls.PRESETS[name])
+    def preset(cls, name: str | os.PathLike) -> FurutaParams:
+        """A named preset (``paper``, the default; ``quanser``, Quanser's damping), or a rig's own
+        parameters from a TOML file (``rig.toml``, see :meth:`from_toml`): what ``--params`` of
+        every command takes."""
+        text = str(name)
+        if text in cls.PRESETS:
+            return cls(**cls.PRESETS[text])
+        if text.endswith(".toml"):
+            return cls.from_toml(text)
+        raise ValueError(
+            f"unknown preset {text!r}; valid presets: {', '.join(cls.PRESETS)}, or a .toml file "
+            "of parameters (e.g. rig.toml holding Mp = 0.030)"
+        )
+
+    @classmethod
+    def from_toml(cls, path: str | os.PathLike) -> FurutaParams:
+        """Parameters from a TOML file: any fields (``Mp = 0.030``, SI units), the others from the
+        ``base`` preset (``base = "quanser"``; default ``paper``). An unknown field, a value that
+        is not a number, and a non-physical one (a negative mass) are refused with the file's
+        line; the inertias Jr and Jp follow the masses and lengths unless given."""
+        import tomllib
+
+        path = Path(path)
+        try:
+            if path.stat().st_size > MAX_PARAMS_BYTES:
+                raise ValueError(f"{path} is larger than a parameter file ({MAX_PARAMS_BYTES} B)")
+            text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ValueError(f"cannot read parameter file {path}: {exc.strerror or exc}") from None
+        except UnicodeDecodeError:
+            raise ValueError(f"{path} is not a text (TOML) file of parameters") from None
+        try:
+            raw = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"{path}: not valid TOML: {exc}") from None
+        lines = text.splitlines()
+
+        def where(key: str) -> str:
+            for number, line in enumerate(lines, 1):
+                if re.match(rf"\s*{re.escape(key)}\s*=", line):
+                    return f"{path}:{number}"
+            return str(path)
+
+        base = raw.pop("base", "paper")
+        if base not in cls.PRESETS:
+            raise ValueError(
+                f"{where('base')}: unknown base preset {base!r}; valid: {', '.join(cls.PRESETS)}"
+            )
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        for key, value in raw.items():
+            if key not in fields:
+                raise ValueError(
+                    f"{where(key)}: unknown parameter {key!r}; valid: base, {', '.join(fields)}"
+                )
+            whole = fields[key].type in ("int", int)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ValueError(f"{where(key)}: {key} must be a number, got {value!r}")
+            if whole and value != int(value):
+                raise ValueError(f"{where(key)}: {key} must be a whole number, got {value!r}")
+            bad = values.rule_of(cls, key).problem(value)
+            if bad:
+                raise ValueError(f"{where(key)}: {key} {bad}")
+        return cls(**{**cls.PRESETS[base], **raw})
+
+    def to_toml(self) -> str:
+        """The parameters as a TOML file :meth:`from_toml` reads back (every field)."""
+        rows = [f"{f.name} = {getattr(self, f.name)!r}" for f in dataclasses.fields(self)]
+        return "# ctrlbox FurutaParams (SI units)\n" + "\n".join(rows) + "\n"
 
     def replace(self, **changes: float) -> FurutaParams:
         """A copy with some fields changed; derived inertias are kept unless given."""

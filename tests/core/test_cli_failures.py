@@ -12,15 +12,7 @@ from pathlib import Path
 
 import pytest
 import viewer_deps
-from clitools import ctrlbox, ctrlbox_command
-
-
-def one_line_error(p: subprocess.CompletedProcess) -> str:
-    """The error line of a failed command, after checking there is no traceback."""
-    assert "Traceback" not in p.stderr, p.stderr
-    errors = [line for line in p.stderr.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1, p.stderr
-    return errors[0]
+from clitools import ctrlbox, ctrlbox_command, one_line_error
 
 
 @pytest.mark.parametrize(

@@ -4,13 +4,12 @@ time cursor on the last step."""
 
 from __future__ import annotations
 
-import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
 import viewer_deps
-from clitools import ctrlbox
+from clitools import ctrlbox, one_line_error
 
 from ctrlbox.model.params import FurutaParams
 from ctrlbox.recording import read_scalars, read_summary, read_text_log
@@ -18,13 +17,6 @@ from ctrlbox.recording.plot import PLOT_DPI, PLOT_SIZE_IN, break_at_wraps, plot_
 
 DT = 1 / 250  # the Furuta tasks' control period
 NAMES = ("theta", "alpha", "theta_dot", "alpha_dot")
-
-
-def one_line_error(p: subprocess.CompletedProcess) -> str:
-    assert "Traceback" not in p.stderr, p.stderr
-    errors = [line for line in p.stderr.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1, p.stderr
-    return errors[0]
 
 
 @pytest.fixture(scope="module")

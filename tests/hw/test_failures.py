@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 import pytest
-from clitools import ctrlbox, ctrlbox_command, env_wide
+from clitools import ctrlbox, ctrlbox_command, env_wide, one_line_error
 from hwtools import EMULATOR_STALE, REALTIME, Rig
 
 from ctrlbox import FurutaModel
@@ -22,13 +22,6 @@ from ctrlbox.loop import LoopConfig, run
 from ctrlbox.registry import make_controller
 from ctrlbox.targets.base import TargetConfig
 from ctrlbox.tasks import get_task
-
-
-def one_line_error(stderr: str) -> str:
-    assert "Traceback" not in stderr, stderr
-    errors = [line for line in stderr.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1, stderr
-    return errors[0]
 
 
 def hw_run(rig: Rig, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 import pytest
-from clitools import ctrlbox_command, env_wide
+from clitools import ctrlbox_command, env_wide, one_line_error
 from hwtools import REALTIME, Rig, cmdline, descendants, firmware_tools_missing
 from slowcontroller import Sleepy
 
@@ -69,11 +69,6 @@ def test_against_a_stricter_watchdog_the_limit_in_use_stays_a_period_below_it():
 
 
 # ---------------------------------------------------------------------------- stale stops
-def one_line_error(stderr: str) -> str:
-    assert "Traceback" not in stderr, stderr
-    errors = [line for line in stderr.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1, stderr
-    return errors[0]
 
 
 def host(rig: Rig, *extra: str) -> subprocess.Popen:

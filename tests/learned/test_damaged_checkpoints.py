@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from clitools import ctrlbox
+from clitools import ctrlbox, one_line_error
 
 from ctrlbox.learned import pretrained
 from ctrlbox.learned.checkpoint import (
@@ -30,13 +30,6 @@ from ctrlbox.learned.checkpoint import (
     save_checkpoint,
 )
 from ctrlbox.learned.models import make_model
-
-
-def one_line_error(stderr: str) -> str:
-    assert "Traceback" not in stderr, stderr
-    errors = [line for line in stderr.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1, stderr
-    return errors[0]
 
 
 @pytest.fixture

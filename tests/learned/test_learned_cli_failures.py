@@ -15,17 +15,10 @@ import time
 from pathlib import Path
 
 import pytest
-from clitools import ctrlbox, ctrlbox_command, env_wide, read_until
+from clitools import ctrlbox, ctrlbox_command, env_wide, one_line_error, read_until
 
 TINY_BC = ["--model-option", "hidden=16", "--model-option", "n_layer=1", "--model-option", "K=4"]
 QUICK = ["--epochs", "1", "--steps-per-epoch", "20", "--eval-episodes", "2"]
-
-
-def one_line_error(stderr: str) -> str:
-    assert "Traceback" not in stderr, stderr
-    errors = [line for line in stderr.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1, stderr
-    return errors[0]
 
 
 @pytest.fixture(scope="module")
