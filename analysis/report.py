@@ -19,7 +19,6 @@ from ctrlbox.analysis.report_claims import answer_section, claims_table
 from ctrlbox.analysis.report_conclusion import FAILS, HOLDS, budget_phrase, conclusion
 from ctrlbox.analysis.report_inputs import LATENCY_FILE, Inputs, read_inputs
 from ctrlbox.analysis.report_tables import (
-    _groups,
     dataset_table,
     labels_table,
     noise_data,
@@ -28,6 +27,7 @@ from ctrlbox.analysis.report_tables import (
     precision_table,
     rig_table,
     streaming_table,
+    table_groups,
     timestep_table,
 )
 from ctrlbox.analysis.results_table import (
@@ -54,7 +54,7 @@ def make_figures(inp: Inputs, out: Path) -> dict[str, Path | None]:
     made: dict[str, Path | None] = {}
 
     curves: dict[str, dict[str, list]] = {}
-    for (dataset, model, options, compat), g in _groups(inp, "expert").items():
+    for (dataset, model, options, compat), g in table_groups(inp, "expert").items():
         if compat != "paper" or options:
             continue
         title = f"{TASK_NAMES.get(exp.datasets[dataset].task)} ({dataset})"

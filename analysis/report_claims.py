@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 from ctrlbox.analysis.report_conclusion import budget_phrase, earlier_answer_sigmas
 from ctrlbox.analysis.report_inputs import Inputs
-from ctrlbox.analysis.report_tables import _md_table, noise_data
+from ctrlbox.analysis.report_tables import md_table, noise_data
 from ctrlbox.analysis.results_table import (
     MODEL_NAMES,
     TASK_NAMES,
@@ -749,11 +749,11 @@ def claim_real_system(inp: Inputs) -> tuple[str, str]:
     swing-up with PD handover, take-over) reproduces the paper's DLSTM where some row's 95 %
     interval over seeds reaches the paper's value; DT's part is not measured where no DT row
     exists."""
-    from ctrlbox.analysis.report_tables import _rig_seed
+    from ctrlbox.analysis.report_tables import rig_seed
 
     found: dict[str, dict[int, float]] = {}
     for r in inp.rig:
-        found.setdefault(r["row"], {})[_rig_seed(r)] = float(r["mean"])
+        found.setdefault(r["row"], {})[rig_seed(r)] = float(r["mean"])
     rows = [row for row in inp.experiment.rig if "release" not in row["row"].lower()]
     if not any(found.get(row["row"]) for row in rows):
         return NOT_MEASURED, "no rig results"
@@ -845,7 +845,7 @@ def claims_table(inp: Inputs) -> str:
     rows = claims_rows(inp)
     if not rows:
         return "_No claims in the paper's values file._"
-    return _md_table(
+    return md_table(
         ["claim", "verdict", "rests on (cells: dataset, model ×seeds; rule)"],
         [
             [f"{text} (`{key}`)", f"**{verdict}**", rests.replace("|", "\\|")]

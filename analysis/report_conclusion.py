@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from ctrlbox.analysis.report_inputs import Inputs
-from ctrlbox.analysis.report_tables import _groups, noise_data
+from ctrlbox.analysis.report_tables import noise_data, table_groups
 from ctrlbox.analysis.results_table import (
     MODEL_NAMES,
     TASK_NAMES,
@@ -145,7 +145,7 @@ def _timestep_statements(inp: Inputs) -> tuple[list[str], list[str]]:
     """Whether another timestep embedding of DT changes whether it holds: statements, open
     points. Rule: an option decides where DT with it holds on every seed (≥ HOLDS) and with
     N(0, 1) falls on every seed (< FAILS), or the other way round."""
-    options = _groups(inp, "timestep")
+    options = table_groups(inp, "timestep")
     if not options:
         return [], []
     datasets = list(dict.fromkeys(key[0] for key in options))
@@ -341,7 +341,7 @@ def conclusion(inp: Inputs) -> list[str]:
             + ", ".join(f"σ {s:g}: {c}" for s, c in cov)
             + ")."
         )
-    labels = _groups(inp, "labels")
+    labels = table_groups(inp, "labels")
     lab = {m: _seed_dict(g) for (_, m, _, _), g in labels.items()}
     if lab and all(lab.values()):
         held = [MODEL_NAMES[m] for m, v in lab.items() if seed_state(v) == "holds"]

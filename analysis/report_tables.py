@@ -23,20 +23,20 @@ from ctrlbox.analysis.results_table import (
 )
 
 
-def _md_table(header: list[str], rows: list[list[str]]) -> str:
+def md_table(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join(lines)
 
 
-def _groups(inp: Inputs, table: str) -> dict[tuple, Group]:
+def table_groups(inp: Inputs, table: str) -> dict[tuple, Group]:
     cells = [c for c in inp.experiment.cells if c.table == table]
     return group_cells(cells, inp.results)
 
 
 def paper_table(inp: Inputs, table: str) -> str:
     """The paper's expert or replay table: a row per (environment, model, compat)."""
-    groups = _groups(inp, table)
+    groups = table_groups(inp, table)
     if not groups:
         return "_No cells of this table in the experiment file._"
     seeds = sorted({s for g in groups.values() for s in g.seeds})
@@ -56,7 +56,7 @@ def paper_table(inp: Inputs, table: str) -> str:
         row += [g.per_seed(s) if s in g.seeds else "" for s in seeds]
         row += [g.over_seeds(), g.cpu_minutes()]
         rows.append(row)
-    return _md_table(header, rows)
+    return md_table(header, rows)
 
 
 def noise_data(inp: Inputs) -> tuple[list[float], dict, dict, dict[float, str]]:
@@ -109,7 +109,7 @@ def noise_table(inp: Inputs) -> str:
         ratio = stats.get("step_change_ratio")
         row.append(f"{ratio:.2f}" if ratio is not None else MISSING)
         rows.append(row)
-    return _md_table(header, rows)
+    return md_table(header, rows)
 
 
 def timestep_table(inp: Inputs) -> str:
@@ -127,11 +127,11 @@ def timestep_table(inp: Inputs) -> str:
         losses = ", ".join(f"{v:.4f}" for v in g.final_losses()) or MISSING
         sigma = f"{action_noise(exp, dataset):g}"
         rows.append([f"`{dataset}`", sigma, label, g.over_seeds(), losses])
-    return _md_table(header, rows)
+    return md_table(header, rows)
 
 
 def labels_table(inp: Inputs) -> str:
-    groups = _groups(inp, "labels")
+    groups = table_groups(inp, "labels")
     if not groups:
         return "_No intended-label cells in the experiment file._"
     rows = []
@@ -147,7 +147,7 @@ def labels_table(inp: Inputs) -> str:
     for (_, model, options, compat), g in groups.items():
         other = noisy_groups.get((noisy, model, options, compat))
         rows.append([MODEL_NAMES[model], g.over_seeds(), other.over_seeds() if other else "—"])
-    return _md_table(
+    return md_table(
         ["model", "0.5 V run, intended labels", "0.5 V run, applied (noisy) labels"], rows
     )
 
@@ -192,7 +192,7 @@ def dataset_table(inp: Inputs) -> str:
         "step change / RMS",
         "share of \\|u\\| > 1 V",
     ]
-    return _md_table(header, rows)
+    return md_table(header, rows)
 
 
 def _tq(stats: dict) -> str:
@@ -234,13 +234,13 @@ def precision_table(inp: Inputs) -> str:
             return f"_No cell has been trained in both precisions; {only_bf16} in bf16 only._"
         return "_No cell has been trained in bf16 yet (`ctrlbox grid run ... --precision bf16`)._"
     header = ["cell", "fp32 return", "bf16 return", "final loss fp32 / bf16", "CPU fp32 / bf16"]
-    table = _md_table(header, rows)
+    table = md_table(header, rows)
     if only_bf16:
         table += f"\n\n{only_bf16} further cells were trained in bf16 only (tables above, marked)."
     return table
 
 
-def _rig_seed(result: dict) -> int:
+def rig_seed(result: dict) -> int:
     """The cell seed of a rig result (files from before seeds were written carry it in the id)."""
     if "seed" in result:
         return int(result["seed"])
@@ -257,7 +257,7 @@ def rig_table(inp: Inputs) -> str:
     rows_of = inp.experiment.rig
     if not rows_of:
         return "_The experiment file has no `[[rig]]` rows._"
-    found = {(r["row"], _rig_seed(r)): r for r in inp.rig}
+    found = {(r["row"], rig_seed(r)): r for r in inp.rig}
     rows = []
     for row in sorted(rows_of, key=lambda r: r["order"]):
         per_seed, means, misses, lost, episodes, command = [], [], 0, 0, set(), None
@@ -297,7 +297,7 @@ def rig_table(inp: Inputs) -> str:
         )
     header = ["row", "paper", "per seed (mean ± std)", "over seeds [95 % CI]", "episodes a seed"]
     header += ["deadline misses / lost states", "host load (1-min average)", "command"]
-    return _md_table(header, rows)
+    return md_table(header, rows)
 
 
 def streaming_table(inp: Inputs) -> str:
@@ -335,4 +335,4 @@ def streaming_table(inp: Inputs) -> str:
         "largest episode difference",
         "eval wall s, window / streaming",
     ]
-    return _md_table(header, rows)
+    return md_table(header, rows)

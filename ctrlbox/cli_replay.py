@@ -21,13 +21,13 @@ def controllers() -> None:
     """
     from rich.table import Table
 
-    from ctrlbox.registry import CONTROLLER_GROUP, _entries
+    from ctrlbox.registry import CONTROLLER_GROUP, registered
 
     table = Table(title="controllers (entry-point group ctrlbox.controllers)")
     table.add_column("name")
     table.add_column("provided by")
     table.add_column("description")
-    for name, ep in _entries(CONTROLLER_GROUP).items():
+    for name, ep in registered(CONTROLLER_GROUP).items():
         try:
             doc = (ep.load().__doc__ or "").strip().splitlines()[0]
         except Exception as exc:  # a broken plugin must not hide the others
@@ -46,7 +46,7 @@ def controllers() -> None:
     targets.add_column("name")
     targets.add_column("provided by")
     targets.add_column("its options (flags of ctrlbox run)")
-    for name, ep in _entries(TARGET_GROUP).items():
+    for name, ep in registered(TARGET_GROUP).items():
         try:
             record = getattr(ep.load(), "Options", None)
             flags = ", ".join(flag_names(record)) if record else "none"

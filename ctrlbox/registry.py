@@ -33,7 +33,8 @@ _BUILTIN = {
 
 
 @cache
-def _entries(group: str) -> dict[str, EntryPoint]:
+def registered(group: str) -> dict[str, EntryPoint]:
+    """Every entry of ``group`` by name: the core's built-in ones, then the installed ones."""
     found = {name: EntryPoint(name, value, group) for name, value in _BUILTIN[group].items()}
     for ep in entry_points(group=group):
         found[ep.name] = ep
@@ -42,17 +43,17 @@ def _entries(group: str) -> dict[str, EntryPoint]:
 
 def available_controllers() -> list[str]:
     """Names of every registered controller."""
-    return list(_entries(CONTROLLER_GROUP))
+    return list(registered(CONTROLLER_GROUP))
 
 
 def available_targets() -> list[str]:
     """Names of every registered target."""
-    return list(_entries(TARGET_GROUP))
+    return list(registered(TARGET_GROUP))
 
 
 def controller_class(name: str) -> Any:
     """The class (or factory) registered as controller ``name``."""
-    entries = _entries(CONTROLLER_GROUP)
+    entries = registered(CONTROLLER_GROUP)
     if name not in entries:
         raise ControllerError(
             f"unknown controller {name!r}; valid controllers: {', '.join(entries)}"
@@ -81,7 +82,7 @@ def make_controller(name: str, ctx: ControlContext, **options: Any) -> Controlle
 
 def target_class(name: str) -> Any:
     """The class registered as target ``name``."""
-    entries = _entries(TARGET_GROUP)
+    entries = registered(TARGET_GROUP)
     if name not in entries:
         raise ValueError(f"unknown target {name!r}; valid targets: {', '.join(entries)}")
     return entries[name].load()

@@ -328,7 +328,7 @@ def _run_mcu_bench(
     import sys
 
     from ctrlbox.cli_output import fail
-    from ctrlbox.hw.emulator import _held_by_emulator
+    from ctrlbox.hw.emulator import held_by_emulator
     from ctrlbox.model.params import FurutaParams
 
     if not (rate == int(rate) and 31 <= rate <= 10000):
@@ -345,7 +345,7 @@ def _run_mcu_bench(
         fail(str(exc))
     if link is not None and link.exists() and not link.is_symlink():
         fail(f"{link} exists and is not a symlink; refusing to replace it (choose another --link)")
-    if link is not None and link.is_symlink() and _held_by_emulator(link):
+    if link is not None and link.is_symlink() and held_by_emulator(link):
         fail(f"{link} is the link of a running emulator: stop that one first, or choose another")
     settings = {
         "RATE_HZ": str(int(rate)),

@@ -432,7 +432,7 @@ def _replace_symlink(path: Path, target: str) -> None:
             f"{path} exists and is not a symlink; refusing to replace it (choose another --link)"
         )
     # A stale link may name the very pty we were just given (the number was free again): ours.
-    if path.is_symlink() and os.readlink(path) != target and _held_by_emulator(path):
+    if path.is_symlink() and os.readlink(path) != target and held_by_emulator(path):
         raise FileExistsError(
             f"{path} is the link of a running emulator ({os.readlink(path)}): stop that one "
             "first, or choose another --link"
@@ -444,7 +444,7 @@ def _replace_symlink(path: Path, target: str) -> None:
     os.replace(partial, path)
 
 
-def _held_by_emulator(link: Path) -> bool:
+def held_by_emulator(link: Path) -> bool:
     """Whether ``link`` points at a pty that a running emulator holds (its flock is taken).
 
     A stale link (its emulator died) points at a pty that is gone, or that the system has given

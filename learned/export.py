@@ -171,7 +171,7 @@ def export_onnx(
     try:
         os.chmod(tmp, file_mode())  # mkstemp's 0600 would survive the rename: follow the umask
         say("tracing the policy with torch.onnx (tens of seconds)")
-        with _quiet_exporter():
+        with quiet_exporter():
             program = torch.onnx.export(
                 wrapper,
                 example,
@@ -207,7 +207,7 @@ def export_onnx(
 
 
 @contextlib.contextmanager
-def _quiet_exporter():
+def quiet_exporter():
     """Hide the exporter's progress lines, warnings and log records (torchvision etc.)."""
     logger = logging.getLogger("torch.onnx")
     level = logger.level

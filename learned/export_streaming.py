@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from ctrlbox.learned.export import ExportError, _quiet_exporter, session_options
+from ctrlbox.learned.export import ExportError, quiet_exporter, session_options
 
 STREAM_INPUTS = ("returns_to_go", "states", "timesteps", "prev_actions", "h", "c")
 FIRST_INPUTS = ("returns_to_go", "states", "timesteps")  # an episode's first step: no a_{t-1}
@@ -95,7 +95,7 @@ class StreamingOnnx:
 
         buffer = io.BytesIO()
         try:
-            with _quiet_exporter(), torch.no_grad():
+            with quiet_exporter(), torch.no_grad():
                 torch.onnx.export(
                     module.eval(),
                     tuple(example[n] for n in names),

@@ -101,3 +101,32 @@ def test_the_core_never_imports_a_plugin_room(plugin):
     core = [m for m in edges if not m.startswith(PLUGINS)]
     offenders = sorted(f"{m} -> {t}" for m in core for t in edges[m] if t.startswith(plugin))
     assert not offenders, offenders
+
+
+def private_imports(root: Path = ROOT, rooms: dict[str, str] = ROOMS) -> list[str]:
+    """``from ctrlbox.x import _name``: a module reaching into another's private names."""
+    found = []
+    for name, file in modules(root, rooms).items():
+        for node in ast.walk(ast.parse(file.read_text(), str(file))):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith(tuple(rooms)):
+                found += [
+                    f"{name}: from {node.module} import {a.name}"
+                    for a in node.names
+                    if a.name.startswith("_") and not a.name.startswith("__")
+                ]
+    return sorted(found)
+
+
+def test_the_private_name_check_finds_one(tmp_path):
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("def _helper():\n    return 1\n")
+    (pkg / "b.py").write_text("from pkg.a import _helper\n")
+    assert private_imports(tmp_path, {"pkg": "pkg"}) == ["pkg.b: from pkg.a import _helper"]
+
+
+def test_no_module_imports_a_private_name_from_another():
+    """A name one module shares with another is public (no leading underscore): what a room
+    offers its neighbours is visible in its names."""
+    assert private_imports() == []
