@@ -4,7 +4,7 @@ logs in the Rerun viewer); registered on the ``ctrlbox`` app by ctrlbox/cli.py."
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -13,47 +13,62 @@ from ctrlbox.cli_output import err_console, fail, make_console
 REPLAYER_GROUP = "ctrlbox.replayers"
 
 
+def _registry_table(title: str, group: str, column: str, describe: Any) -> Any:
+    """A table of the entries of ``group``: name, module, and ``describe(loaded object)``; an
+    entry that does not load says why in its row (a broken plugin must not hide the others)."""
+    from rich.table import Table
+
+    from ctrlbox.registry import registered
+
+    table = Table(title=title)
+    for name in ("name", "provided by", column):
+        table.add_column(name)
+    for name, ep in registered(group).items():
+        try:
+            text = describe(ep.load())
+        except Exception as exc:
+            text = f"[red]cannot load: {exc}[/]"
+        table.add_row(name, ep.value.split(":")[0], text)
+    return table
+
+
 def controllers() -> None:
     """List the registered controllers and targets (built in and from plugins), with each
     target's options.
 
     Example: ctrlbox controllers
     """
-    from rich.table import Table
+    from ctrlbox.cli_output import flag_names
+    from ctrlbox.registry import CONTROLLER_GROUP, TARGET_GROUP
 
-    from ctrlbox.registry import CONTROLLER_GROUP, registered
+    def first_line(obj: Any) -> str:
+        return (obj.__doc__ or "").strip().splitlines()[0]
 
-    table = Table(title="controllers (entry-point group ctrlbox.controllers)")
-    table.add_column("name")
-    table.add_column("provided by")
-    table.add_column("description")
-    for name, ep in registered(CONTROLLER_GROUP).items():
-        try:
-            doc = (ep.load().__doc__ or "").strip().splitlines()[0]
-        except Exception as exc:  # a broken plugin must not hide the others
-            doc = f"[red]cannot load: {exc}[/]"
-        table.add_row(name, ep.value.split(":")[0], doc)
+    def flags(cls: Any) -> str:
+        record = getattr(cls, "Options", None)
+        return ", ".join(flag_names(record)) if record else "none"
+
     console = make_console()
-    console.print(table)
+    console.print(
+        _registry_table(
+            "controllers (entry-point group ctrlbox.controllers)",
+            CONTROLLER_GROUP,
+            "description",
+            first_line,
+        )
+    )
     console.print(
         "Compose a swing-up and a stabilizer with --handover, e.g. "
         "`ctrlbox run -c energy --handover lqr`."
     )
-    from ctrlbox.cli_output import flag_names
-    from ctrlbox.registry import TARGET_GROUP
-
-    targets = Table(title="targets (entry-point group ctrlbox.targets): ctrlbox run --target NAME")
-    targets.add_column("name")
-    targets.add_column("provided by")
-    targets.add_column("its options (flags of ctrlbox run)")
-    for name, ep in registered(TARGET_GROUP).items():
-        try:
-            record = getattr(ep.load(), "Options", None)
-            flags = ", ".join(flag_names(record)) if record else "none"
-        except Exception as exc:  # a broken plugin must not hide the others
-            flags = f"[red]cannot load: {exc}[/]"
-        targets.add_row(name, ep.value.split(":")[0], flags)
-    console.print(targets)
+    console.print(
+        _registry_table(
+            "targets (entry-point group ctrlbox.targets): ctrlbox run --target NAME",
+            TARGET_GROUP,
+            "its options (flags of ctrlbox run)",
+            flags,
+        )
+    )
 
 
 def replay(
