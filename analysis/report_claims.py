@@ -191,9 +191,11 @@ def stabilization_answer(inp: Inputs) -> EnvAnswer:
                 text += (
                     "; DLSTM is not ahead of it: the DT-DLSTM gap here is DT's timestep embedding"
                 )
-            else:
+            elif gap > 0:  # tested: the seeds the comparison rules ask for
                 ans.still_falls.setdefault(label, str(init))
                 text += "; DLSTM stays ahead of it"
+            else:
+                text += "; not separated from DLSTM (too few seeds or no significant gap)"
         ts_parts.append(text)
     # the answer to the transformer question
     gap = [s for s in ans.dlstm_ahead if s not in ans.explained]
@@ -807,9 +809,8 @@ def claim_framework(inp: Inputs, stab: EnvAnswer) -> tuple[str, str]:
         return NOT_MEASURED, "DLSTM is ahead of DT nowhere on stabilization"
     if not stab.explained and not stab.still_falls:
         return NOT_MEASURED, (
-            "no DT timestep-option result where DLSTM is ahead of DT ("
-            + ", ".join(stab.dlstm_ahead)
-            + ")"
+            "no DT timestep-option result, with the seeds a test needs, where DLSTM is ahead "
+            "of DT (" + ", ".join(stab.dlstm_ahead) + ")"
         )
     parts = [f"{s}: DT with timestep {o} holds" for s, o in stab.explained.items()]
     parts += [

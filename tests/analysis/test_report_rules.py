@@ -238,6 +238,16 @@ def test_a_holding_timestep_free_dt_changes_the_answer_and_a_falling_one_keeps_i
     assert ("**not reproduced**" if changes else "**reproduced**") in claim
 
 
+def test_one_seed_of_a_falling_timestep_option_decides_no_claim(tmp_path):
+    """A timestep option with a single seed (no test against DLSTM's three) is reported, but the
+    claim that the sequence model explains the gap stays not measured."""
+    text, _ = make(tmp_path, extra_cells=[("clean.dt-timestep_init=none.paper", (4.0,))])
+    timestep = line_of(section(text, "Answer"), "does DT's timestep embedding matter?")
+    assert "not separated from DLSTM" in timestep and "DLSTM stays ahead of it" not in timestep
+    claim = line_of(section(text, "The paper's claims"), "framework-not-transformer")
+    assert "**not measured**" in claim
+
+
 def test_without_timestep_cells_the_answer_says_not_measured(tmp_path):
     text, _ = make(tmp_path)
     answer = section(text, "Answer")
