@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ctrlbox import values
+import ctrlbox.values as values
 from ctrlbox.learned.choices import COMPATS, KINDS
 from ctrlbox.learned.train import TrainConfig
 

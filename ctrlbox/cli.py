@@ -10,7 +10,7 @@ from typing import Annotated
 
 import typer
 
-from ctrlbox import values
+import ctrlbox.values as values
 from ctrlbox.cli_output import (
     TaskName,
     check_number,

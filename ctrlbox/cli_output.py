@@ -15,7 +15,7 @@ from typing import NoReturn
 import typer
 from rich.console import Console
 
-from ctrlbox import values
+import ctrlbox.values as values
 from ctrlbox.tasks import TASKS
 
 

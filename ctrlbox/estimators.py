@@ -27,7 +27,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from ctrlbox import values
+import ctrlbox.values as values
 
 ENCODER_COUNTS = 2048  # counts per revolution of both encoders (FurutaParams.encoder_counts)
 ENCODER_STEP = 2 * math.pi / ENCODER_COUNTS  # rad per count

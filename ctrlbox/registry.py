@@ -68,7 +68,7 @@ def make_controller(name: str, ctx: ControlContext, **options: Any) -> Controlle
     go to the supervisor: handover_angle, hysteresis, max_rate).
     """
     if "+" in name:
-        from ctrlbox import values
+        import ctrlbox.values as values
         from ctrlbox.controllers.handover import HandoverOptions, HandoverSupervisor
 
         swing, _, stab = name.partition("+")

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from ctrlbox import values
+import ctrlbox.values as values
 
 INITIAL_STATES = ("hanging", "upright")
 # The emulator runs beside the host on one machine: a loaded machine (trainings in the

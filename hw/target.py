@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from ctrlbox import values
+import ctrlbox.values as values
 from ctrlbox.estimators import KalmanRateEstimator, quantization_std
 from ctrlbox.hw.link import DEVICE_SYSTEM_ID, PROTOCOL_VERSION, Link, heartbeat
 from ctrlbox.model import FurutaModel

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from ctrlbox import values
+import ctrlbox.values as values
 from ctrlbox.cli_output import progress_bar
 from ctrlbox.learned.collect import rollout
 from ctrlbox.results import EpisodeResult

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from ctrlbox import values
+import ctrlbox.values as values
 from ctrlbox.atomic import write_json
 from ctrlbox.doctor import BF16_FLAGS
 from ctrlbox.learned.choices import COMPATS, DEVICES, KINDS, PRECISIONS

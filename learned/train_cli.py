@@ -25,7 +25,7 @@ from typing import Annotated, Any
 
 import typer
 
-from ctrlbox import values
+import ctrlbox.values as values
 from ctrlbox.cli_output import err_console, fail
 
 # Help beyond a field's comment in TrainConfig (the comment is used for the others).

@@ -12,7 +12,7 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
-from ctrlbox import values
+import ctrlbox.values as values
 from ctrlbox.model import FurutaModel
 
 

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ctrlbox import values
+import ctrlbox.values as values
 from ctrlbox.controllers.base import Controller, ControllerError, as_batch
 
 SWINGUP, STABILIZE = 0, 1

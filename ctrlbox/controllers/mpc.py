@@ -29,7 +29,7 @@ from typing import Any, ClassVar
 import casadi as ca
 import numpy as np
 
-from ctrlbox import values
+import ctrlbox.values as values
 from ctrlbox.controllers.base import (
     ControlContext,
     ControllerBase,

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
-from ctrlbox import values
+import ctrlbox.values as values
 
 # The most a parameter file may hold (a few dozen lines are all it needs).
 MAX_PARAMS_BYTES = 64 * 1024

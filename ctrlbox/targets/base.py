@@ -7,7 +7,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from ctrlbox import values
+import ctrlbox.values as values
 from ctrlbox.estimators import ESTIMATORS
 
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ctrlbox import values
+import ctrlbox.values as values
 from ctrlbox.estimators import ESTIMATORS
 from ctrlbox.model import FurutaModel
 from ctrlbox.targets.base import SensorModel, TargetConfig

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ctrlbox import values
+import ctrlbox.values as values
 
 KINDS = ("furuta", "gym")
 

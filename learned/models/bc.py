@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
-from ctrlbox import values
+import ctrlbox.values as values
 from ctrlbox.learned.choices import COMPATS
 from ctrlbox.learned.models.tokens import ActionHead, WindowPolicy
 

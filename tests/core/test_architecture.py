@@ -55,8 +55,12 @@ def imports(name: str, file: Path, known: dict[str, Path]) -> set[str]:
             if node.level:  # relative: from . import x, from ..y import z
                 up = package.split(".")[: len(package.split(".")) - node.level + 1]
                 base = ".".join(up + ([base] if base else []))
-            for alias in node.names:  # `from pkg import module` imports the module
-                found.add(f"{base}.{alias.name}" if f"{base}.{alias.name}" in known else base)
+            # `from pkg import name` runs pkg (its __init__) and reads the name from it: an
+            # edge to the package, and to the module where the name is one.
+            found.add(base)
+            for alias in node.names:
+                if f"{base}.{alias.name}" in known:
+                    found.add(f"{base}.{alias.name}")
     return {m for m in found if m in known and m != name}
 
 
@@ -84,6 +88,19 @@ def test_the_check_finds_a_circle_through_a_lazy_import(tmp_path):
     (pkg / "b.py").write_text(
         "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import pkg.a\n"
     )
+    assert circles(graph(tmp_path, {"pkg": "pkg"})) == []
+
+
+def test_the_check_finds_a_circle_through_a_package_that_a_module_reads_a_name_from(tmp_path):
+    """`from pkg import helpers` in a module that pkg's __init__ imports runs pkg half-built:
+    a circle pkg -> pkg.a -> pkg, though pkg.helpers imports nothing."""
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("from pkg.a import A\n")
+    (pkg / "helpers.py").write_text("H = 1\n")
+    (pkg / "a.py").write_text("from pkg import helpers\nA = helpers.H\n")
+    assert circles(graph(tmp_path, {"pkg": "pkg"})) == [["pkg", "pkg.a"]]
+    (pkg / "a.py").write_text("import pkg.helpers as helpers\nA = helpers.H\n")
     assert circles(graph(tmp_path, {"pkg": "pkg"})) == []
 
 
