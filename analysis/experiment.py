@@ -350,14 +350,12 @@ def load_experiment(path: str | Path, known_tasks: list[str] | None = None) -> E
             )
         options = tuple(sorted(entry.get("model_options", {}).items()))
         batch_size = entry.get("batch_size", 0)
+        batch_rule = values.rule_of(TrainConfig, "batch_size")
         wrong = isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1
-        if "batch_size" in entry and (
-            wrong or values.rule_of(TrainConfig, "batch_size").problem(batch_size)
-        ):
-            high = values.rule_of(TrainConfig, "batch_size").high
+        if "batch_size" in entry and (wrong or batch_rule.problem(batch_size)):
             raise err(
                 _line_of(lines, "[[grid]]", nth=n, key="batch_size"),
-                f"batch_size must be an integer in [1, {high:g}], got {batch_size!r}",
+                f"batch_size must be an integer in [1, {batch_rule.high:g}], got {batch_size!r}",
             )
         spec = datasets[entry["dataset"]]
         for model, compat, seed in itertools.product(models, compats, seeds):

@@ -176,8 +176,9 @@ def run(
             f"task {task.name!r} is a gymnasium environment: run it on the gymnasium target, "
             f"not {target.name!r}"
         )
-    horizon = min(cfg.horizon or task.horizon, task.horizon) if task.is_gym else cfg.horizon
-    horizon = horizon or task.horizon
+    horizon = cfg.horizon or task.horizon
+    if task.is_gym:  # its environment's time limit ends an episode there
+        horizon = min(horizon, task.horizon)
     check_size(cfg.episodes, min(cfg.batch_size, cfg.episodes), horizon, task.dt)
     starts = task.starts(cfg.seed, cfg.episodes)
     result = RunResult(

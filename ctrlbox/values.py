@@ -101,6 +101,15 @@ def field(
     )
 
 
+def field_like(record: type, name: str) -> Any:
+    """A field with the default and the rule of ``record``'s field ``name``: an option that sets
+    that field keeps its range in one place."""
+    f = record.__dataclass_fields__[name]
+    return dataclasses.field(
+        default=f.default, default_factory=f.default_factory, metadata=f.metadata
+    )
+
+
 def rule_of(record: Any, name: str) -> Rule:
     """The rule of field ``name`` of a dataclass (a class or an instance); a field without one
     gets the rule that every number has (finite)."""

@@ -8,7 +8,6 @@ from dataclasses import dataclass
 import numpy as np
 
 import ctrlbox.values as values
-from ctrlbox.estimators import ESTIMATORS
 from ctrlbox.model import FurutaModel
 from ctrlbox.targets.base import SensorModel, TargetConfig
 from ctrlbox.targets.safety import soft_arm_limit
@@ -27,9 +26,10 @@ class SimOptions(values.Checked):
     """
 
     sensor_model: bool = False
-    sensor_noise: float = values.field(0.0, 0.0, 1e6)
-    sensor_latency: int = values.field(1, 0, 1000)  # a delay line of that many states
-    estimator: str = values.field("kalman", choices=tuple(ESTIMATORS))
+    # The sensor model's fields, with their defaults and ranges (SensorModel's).
+    sensor_noise: float = values.field_like(SensorModel, "noise_counts")
+    sensor_latency: int = values.field_like(SensorModel, "latency_steps")
+    estimator: str = values.field_like(SensorModel, "estimator")
 
     def __post_init__(self) -> None:
         super().__post_init__()

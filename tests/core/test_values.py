@@ -192,6 +192,17 @@ def test_every_number_of_every_option_record_has_its_range_on_the_field():
     assert not unchecked, f"records that took NaN: {unchecked}"
 
 
+def test_an_option_that_sets_a_field_has_that_fields_rule_and_default():
+    from ctrlbox.targets.base import SensorModel
+    from ctrlbox.targets.sim import SimOptions
+
+    for option, field in [("sensor_noise", "noise_counts"), ("sensor_latency", "latency_steps")]:
+        assert values.rule_of(SimOptions, option) == values.rule_of(SensorModel, field)
+        assert getattr(SimOptions(), option) == getattr(SensorModel(), field)
+    with pytest.raises(values.BadValueError, match="sensor_latency must be in \\[0, 1000\\]"):
+        SimOptions(sensor_model=True, sensor_latency=1001)
+
+
 def test_a_flag_and_its_field_share_one_rule():
     """The handover angle was bounded twice (180 allowed on the command line, refused by the
     supervisor); both now read the field's rule."""
