@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import itertools
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,6 +39,7 @@ from typing import Any
 import ctrlbox.values as values
 from ctrlbox.learned.choices import COMPATS, KINDS
 from ctrlbox.learned.train import TrainConfig
+from ctrlbox.tomlfile import read_toml
 
 MODELS = KINDS  # the models a grid entry may name (TrainConfig's choices)
 BUDGET_KEYS = {
@@ -217,15 +217,7 @@ def load_experiment(path: str | Path, known_tasks: list[str] | None = None) -> E
     ``known_tasks`` defaults to ctrlbox's task registry.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ExperimentError(f"cannot read experiment file {path}: {exc.strerror}") from exc
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ExperimentError(f"{path}: not valid TOML: {exc}") from exc
-    lines = text.splitlines()
+    raw, lines = read_toml(path, "experiment file", ExperimentError)
     if known_tasks is None:
         from ctrlbox.tasks import TASKS
 

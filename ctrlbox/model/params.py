@@ -88,22 +88,10 @@ class FurutaParams(values.Checked):
         ``base`` preset (``base = "quanser"``; default ``paper``). An unknown field, a value that
         is not a number, and a non-physical one (a negative mass) are refused with the file's
         line; the inertias Jr and Jp follow the masses and lengths unless given."""
-        import tomllib
+        from ctrlbox.tomlfile import read_toml
 
         path = Path(path)
-        try:
-            if path.stat().st_size > MAX_PARAMS_BYTES:
-                raise ValueError(f"{path} is larger than a parameter file ({MAX_PARAMS_BYTES} B)")
-            text = path.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ValueError(f"cannot read parameter file {path}: {exc.strerror or exc}") from None
-        except UnicodeDecodeError:
-            raise ValueError(f"{path} is not a text (TOML) file of parameters") from None
-        try:
-            raw = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{path}: not valid TOML: {exc}") from None
-        lines = text.splitlines()
+        raw, lines = read_toml(path, "parameter file", max_bytes=MAX_PARAMS_BYTES)
 
         def where(key: str) -> str:
             for number, line in enumerate(lines, 1):

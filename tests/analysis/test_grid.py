@@ -150,6 +150,19 @@ def test_a_malformed_experiment_file_is_refused_with_its_line(tmp_path, body, li
     assert reason in str(info.value)
 
 
+def test_an_unreadable_experiment_file_is_one_error_naming_it(tmp_path):
+    binary = tmp_path / "exp.toml"
+    binary.write_bytes(b"\xff\xfe[grid]\x00")
+    with pytest.raises(ExperimentError, match=r"is not a text \(TOML\) experiment file"):
+        load_experiment(binary)
+    with pytest.raises(ExperimentError, match=r"cannot read experiment file .*none\.toml"):
+        load_experiment(tmp_path / "none.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[grid\n")
+    with pytest.raises(ExperimentError, match=r"bad\.toml: not valid TOML"):
+        load_experiment(bad)
+
+
 def test_an_unknown_budget_key_is_refused_and_nothing_runs(tmp_path):
     path = experiment_file(tmp_path, GRID_2)
     path.write_text(path.read_text().replace("warmup_steps = 5", "warmup = 5"))
