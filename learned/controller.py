@@ -208,6 +208,7 @@ class LearnedController(StreamingStep, ControllerBase):
         except (CheckpointError, ValueError, KeyError) as exc:
             raise ControllerError(str(exc)) from exc
         self.task = task
+        self._width = task.state_dim
         if opts.threads > 0:
             torch.set_num_threads(opts.threads)
         self.model = model.eval()
@@ -443,10 +444,13 @@ class LearnedController(StreamingStep, ControllerBase):
             self._tensor_windows = [tuple(b[:, i + 1 : i + 1 + K] for b in whole) for i in range(K)]
 
     def __call__(self, x: np.ndarray, reward: np.ndarray | None = None) -> np.ndarray:
-        try:
-            x = self.task.check_input(x)
-        except ValueError as exc:
-            raise ControllerError(f"{self.name}: {exc}") from exc
+        if not (type(x) is np.ndarray and x.ndim == 2 and x.shape[1] == self._width):
+            # The loop's states are (B, S) float arrays already; other input goes through the
+            # task's check, which converts it or says what shape it wants.
+            try:
+                x = self.task.check_input(x)
+            except ValueError as exc:
+                raise ControllerError(f"{self.name}: {exc}") from exc
         if x.shape[0] != self._B:
             raise ControllerError(f"{self.name} was reset for {self._B} episodes, got {x.shape[0]}")
         if reward is not None and self._t > 0:

@@ -91,3 +91,26 @@ def test_the_bound_onnx_streaming_step_gives_torchs_actions_over_episodes(
     _run(torch_ctrl, xs, rewards)
     for mine, ref in zip(ctrl._hc, torch_ctrl._hc, strict=True):
         np.testing.assert_allclose(mine, ref.numpy(), rtol=0, atol=1e-5)
+
+
+def test_the_input_check_is_skipped_only_for_a_state_batch_of_the_right_width(tmp_path):
+    """The loop's (B, 4) float states go straight to the policy; anything else goes through the
+    task's check: a vector is read as one state, a wrong width or a ragged list is refused in
+    one line, and an int array acts as the same floats."""
+    from ctrlbox.controllers.base import ControllerError
+
+    ctrl = _controller(_save(tmp_path / "bc", "bc", K=4), "bc")
+    ctrl.reset(1)
+    x = np.array([[0.1, 3.0, 0.0, 0.2]])
+    want = ctrl(x)
+    ctrl.reset(1)
+    np.testing.assert_array_equal(ctrl([0.1, 3.0, 0.0, 0.2]), want)  # a list, one state
+    for bad in (np.zeros((1, 3)), np.zeros((1, 2, 4)), [[0.0, 1.0], [2.0]]):
+        ctrl.reset(1)
+        with pytest.raises((ControllerError, ValueError)) as refused:
+            ctrl(bad)
+        assert "shape" in str(refused.value) or "inhomogeneous" in str(refused.value)
+    ctrl.reset(1)
+    as_ints = ctrl(np.array([[0, 3, 0, 1]]))
+    ctrl.reset(1)
+    np.testing.assert_array_equal(as_ints, ctrl(np.array([[0.0, 3.0, 0.0, 1.0]])))
