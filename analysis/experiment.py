@@ -368,7 +368,6 @@ def load_experiment(path: str | Path, known_tasks: list[str] | None = None) -> E
                 )
             where[cell.id] = line
             cells.append(cell)
-    from ctrlbox.analysis.rig import parse_rig_rows
 
     rig = parse_rig_rows(
         raw.get("rig", []),
@@ -377,3 +376,56 @@ def load_experiment(path: str | Path, known_tasks: list[str] | None = None) -> E
         err,
     )
     return Experiment(path=path, budgets=budgets, datasets=datasets, cells=cells, rig=rig)
+
+
+# The [[rig]] rows: the paper's real-system table, run by `ctrlbox grid rig`.
+RIG_KEYS = {"row", "cell", "seeds", "args", "initial", "paper", "note"}
+
+
+def parse_rig_rows(entries: list[dict], cells_by_id: dict, line_of, err) -> list[dict[str, Any]]:
+    """The experiment file's ``[[rig]]`` tables, checked: each names a cell the grid makes and
+    the seeds of that cell to run. ``line_of(n, key)`` is the line of the n-th table (or of its
+    key), ``err(line, reason)`` the error to raise. A parsed row's ``cells`` maps each seed to
+    its cell id; :func:`row_seeds` reads the seeds from it."""
+    rows = []
+    for n, entry in enumerate(entries):
+        line = line_of(n)
+        for k in entry:
+            if k not in RIG_KEYS:
+                raise err(
+                    line_of(n, k),
+                    f"unknown rig key {k!r}; rig keys: {', '.join(sorted(RIG_KEYS))}",
+                )
+        if "row" not in entry or entry.get("cell") not in cells_by_id:
+            raise err(line, f"a rig row needs a row name and the id of a cell, got {entry!r}")
+        if entry.get("initial", "hanging") not in ("hanging", "upright"):
+            raise err(line, "initial must be hanging or upright")
+        cell = cells_by_id[entry["cell"]]
+        seeds = entry.get("seeds", [cell.seed])
+        if (
+            not isinstance(seeds, list)
+            or not seeds
+            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds)
+        ):
+            raise err(line, f"seeds must be a list of seeds (integers >= 0), got {seeds!r}")
+        cells_of = {s: re.sub(r"\.s\d+$", f".s{s}", cell.id) for s in sorted(set(seeds))}
+        unknown = [c for c in cells_of.values() if c not in cells_by_id]
+        if unknown:
+            missing = ", ".join(unknown)
+            raise err(line, f"seeds {seeds} name cells the grid does not make: {missing}")
+        rows.append(
+            {
+                **{k: v for k, v in entry.items() if k != "seeds"},
+                "order": n,
+                "controller": cell.model,
+                "task": cell.task,
+                "cells": cells_of,
+                "args": [str(a) for a in entry.get("args", [])],
+            }
+        )
+    return rows
+
+
+def row_seeds(row: dict[str, Any]) -> list[int]:
+    """The seeds of a parsed rig row's cell, in order."""
+    return sorted(row["cells"])

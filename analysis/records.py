@@ -148,3 +148,11 @@ def cpu_model() -> str:
         pass
     units = [f for f in BF16_FLAGS if f in flags]
     return f"{name} ({', '.join(units) or 'no bf16 units'})"
+
+
+def shown_path(path: Path) -> str:
+    """``path`` relative to the working folder, or only its name: no machine path in a result."""
+    try:
+        return Path(path).resolve().relative_to(Path.cwd().resolve()).as_posix()
+    except ValueError:
+        return f".../{Path(path).name}"

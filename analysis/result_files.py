@@ -405,3 +405,13 @@ def load_dataset_stats(path: str | os.PathLike) -> dict[str, Any] | None:
 def load_latency(path: str | os.PathLike) -> dict[str, Any] | None:
     data = read_json(path)
     return None if data is None else checked(path, LATENCY, data)
+
+
+def run_folder(budget: Any, precision: str = "fp32") -> str:
+    """``BUDGET``, or ``BUDGET-PRECISION`` for a precision other than fp32: a cell trained in
+    bf16 is another measurement than the same cell in fp32, and gets its own file."""
+    return budget.name if precision == "fp32" else f"{budget.name}-{precision}"
+
+
+def result_path(results: Path, budget: Any, cell: Any, precision: str = "fp32") -> Path:
+    return results / run_folder(budget, precision) / f"{cell.id}.json"

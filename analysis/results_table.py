@@ -16,8 +16,7 @@ from typing import Any
 import numpy as np
 
 from ctrlbox.analysis.experiment import Cell, Experiment
-from ctrlbox.analysis.grid import result_path
-from ctrlbox.analysis.result_files import DamagedFileError, load_result
+from ctrlbox.analysis.result_files import DamagedFileError, load_result, result_path
 
 MISSING = "missing"
 BF16_MARK = " ᵇ"  # after a per-seed number: the cell was trained in bf16

@@ -497,7 +497,7 @@ def doctor(
     Exits 0 whatever is missing (it is a report), unless --strict.
     Example: ctrlbox doctor
     """
-    from ctrlbox.cli_output import err_console, make_console
+    from ctrlbox.console import err_console, make_console
 
     checks = run_checks()
     print_report(checks, err_console if json_out else make_console())

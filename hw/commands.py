@@ -126,7 +126,7 @@ def emulate(
     """
     import signal
 
-    from ctrlbox.cli_output import fail
+    from ctrlbox.console import fail
     from ctrlbox.hw.emulator import Emulator, EmulatorConfig
 
     if mcu:
@@ -327,7 +327,7 @@ def _run_mcu_bench(
     import math
     import sys
 
-    from ctrlbox.cli_output import fail
+    from ctrlbox.console import fail
     from ctrlbox.hw.emulator import held_by_emulator
     from ctrlbox.model.params import FurutaParams
 

@@ -219,7 +219,7 @@ class HwTarget:
         asked = self.options.stale_periods
         self.stale_periods = stale_limit(asked, self.dt, self.watchdog_ms)
         if self.stale_periods < asked:
-            from ctrlbox.cli_output import err_console
+            from ctrlbox.console import err_console
 
             err_console.print(
                 f"note: stale_periods={asked} ({asked * self.dt * 1e3:.0f} ms) is not a period "

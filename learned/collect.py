@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from ctrlbox.cli_output import progress_bar
+from ctrlbox.console import progress_bar
 from ctrlbox.controllers.base import ControlContext, Controller
 from ctrlbox.loop import simulate
 from ctrlbox.model import FurutaModel

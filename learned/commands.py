@@ -18,7 +18,7 @@ from typing import Annotated, Any, NoReturn
 
 import typer
 
-from ctrlbox.cli_output import TaskName, check_number, fail, make_console
+from ctrlbox.console import TaskName, check_number, fail, make_console
 
 
 class Quality(StrEnum):
@@ -233,7 +233,7 @@ def _exit_now(code: int, message: str) -> NoReturn:
     """
     import os
 
-    from ctrlbox.cli_output import err_console
+    from ctrlbox.console import err_console
 
     err_console.print(f"[bold red]error:[/] {message}", soft_wrap=True)
     sys.stdout.flush()
@@ -243,7 +243,7 @@ def _exit_now(code: int, message: str) -> NoReturn:
 
 def _ppo_config(task: str, n_envs: int, options: list[str] | None) -> Any:
     """The task's PPO settings (ctrlbox.learned.ppo.PPO_PRESETS) with the command line's over."""
-    from ctrlbox.cli_output import parse_kv
+    from ctrlbox.console import parse_kv
     from ctrlbox.controllers.base import ControllerError
     from ctrlbox.learned.ppo import ppo_config_for
 

@@ -377,7 +377,7 @@ class LearnedController(StreamingStep, ControllerBase):
                     f"controller {self.name!r} needs a checkpoint: --checkpoint PATH, or "
                     "pretrained:NAME of a shipped one (`ctrlbox pretrained` lists them)"
                 )
-            from ctrlbox.cli_output import err_console
+            from ctrlbox.console import err_console
 
             err_console.print(f"note: no --checkpoint given: running the shipped {ref}")
         if ref.startswith(PREFIX):

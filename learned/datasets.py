@@ -196,7 +196,7 @@ def _build(
     from minari.data_collector.episode_buffer import EpisodeBuffer
     from minari.dataset.minari_storage import MinariStorage
 
-    from ctrlbox.cli_output import progress_bar
+    from ctrlbox.console import progress_bar
 
     buffers = [
         EpisodeBuffer(
@@ -238,7 +238,7 @@ def _build(
         dataset.storage.update_metadata({METADATA_KEY: meta, "dataset_size": size})
     built = tmp_root / dataset_id
     if show_progress:
-        from ctrlbox.cli_output import err_console
+        from ctrlbox.console import err_console
 
         err_console.print("reading it back, then moving it into place ...", highlight=False)
     # Read it back before it becomes visible: the counts must match what was handed over.

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 import ctrlbox.values as values
-from ctrlbox.cli_output import progress_bar
+from ctrlbox.console import progress_bar
 from ctrlbox.learned.collect import rollout
 from ctrlbox.results import EpisodeResult
 from ctrlbox.tasks import Task, get_task

@@ -177,7 +177,7 @@ def inside_shipped_set(path: Path) -> bool:
     return True
 
 
-# A return below this fails the task: the report's line (ctrlbox.analysis.stats.FAILS) under
+# A return below this fails the task: the report's line (ctrlbox.analysis.report.stats.FAILS) under
 # which a run has fallen, or never swung up, in most of its episodes (the best hold ~6.0).
 FAILS_BELOW = 3.0
 
@@ -245,7 +245,7 @@ def pretrained(
 
     from rich.table import Table
 
-    from ctrlbox.cli_output import fail, make_console
+    from ctrlbox.console import fail, make_console
 
     try:
         entries = index()

@@ -26,7 +26,7 @@ from typing import Annotated, Any
 import typer
 
 import ctrlbox.values as values
-from ctrlbox.cli_output import err_console, fail
+from ctrlbox.console import err_console, fail
 
 # Help beyond a field's comment in TrainConfig (the comment is used for the others).
 HELP = {
@@ -58,7 +58,7 @@ PROGRESS_EVERY_S = 10.0
 
 def _training_bar(steps: int, steps_per_epoch: int) -> Any:
     """The training progress bar of ``train`` (one cell or a pack): steps, loss, epoch, ETA."""
-    from ctrlbox.cli_output import progress_bar
+    from ctrlbox.console import progress_bar
 
     return progress_bar(
         "training",
@@ -112,7 +112,7 @@ def _flag(name: str) -> str:
 
 
 def _parse_model_options(items: list[str] | None) -> dict[str, Any]:
-    from ctrlbox.cli_output import parse_kv
+    from ctrlbox.console import parse_kv
 
     options: dict[str, Any] = {}
     for key, value in parse_kv(items, "--model-option").items():

@@ -15,8 +15,9 @@ import pytest
 from clitools import ctrlbox
 
 from ctrlbox.analysis.experiment import load_experiment
-from ctrlbox.analysis.grid import cell_state, result_path
+from ctrlbox.analysis.grid.cells import cell_state
 from ctrlbox.analysis.records import RESULT_FORMAT
+from ctrlbox.analysis.result_files import result_path
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -50,7 +51,7 @@ CELL = "clean.dt.paper.s0"
 
 
 def result_of(exp, cell_id: str, mean: float = 5.9) -> dict:
-    """A result as analysis/grid.py writes it (every key of its writer)."""
+    """A result as analysis/grid/cells.py writes it (every key of its writer)."""
     cell = next(c for c in exp.cells if c.id == cell_id)
     row = {
         "epoch": 1,
@@ -213,7 +214,7 @@ def test_a_good_result_file_reads_and_keys_a_newer_writer_adds_are_let_through(g
 def test_every_file_committed_under_analysis_results_reads():
     """The validators are backward compatible with every committed file: none is damaged, and the
     report reads each result file the experiment names."""
-    from ctrlbox.analysis.report_inputs import read_inputs
+    from ctrlbox.analysis.report.inputs import read_inputs
 
     root = REPO / "analysis" / "results"
     for path in root.glob("*/*.json"):
@@ -289,7 +290,7 @@ def test_report_warns_about_a_damaged_file_lists_it_and_strict_refuses(grid, tmp
 
 
 def test_a_report_without_damaged_files_has_no_damaged_section(grid, tmp_path):
-    from ctrlbox.analysis.report import build_report, read_inputs
+    from ctrlbox.analysis.report.build import build_report, read_inputs
 
     exp, results = grid
     inputs = read_inputs(exp, results, "cpu", tmp_path / "no-paper.toml")
@@ -347,7 +348,7 @@ def stats(**change) -> dict:
 def test_damaged_statistics_probe_rig_and_latency_files_are_named_and_left_out(
     grid, name, content, reason
 ):
-    from ctrlbox.analysis.report_inputs import read_inputs
+    from ctrlbox.analysis.report.inputs import read_inputs
 
     exp, results = grid
     path = results / name
@@ -361,7 +362,7 @@ def test_damaged_statistics_probe_rig_and_latency_files_are_named_and_left_out(
 
 
 def test_a_good_statistics_file_and_a_damaged_paper_values_file(grid, tmp_path):
-    from ctrlbox.analysis.report_inputs import read_inputs
+    from ctrlbox.analysis.report.inputs import read_inputs
 
     exp, results = grid
     (results / "datasets").mkdir()

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ctrlbox.analysis import figures
+from ctrlbox.analysis.report import figures
 
 
 def test_a_spinning_pendulum_breaks_its_line_at_every_wrap():

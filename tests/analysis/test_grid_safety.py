@@ -27,7 +27,7 @@ from test_grid import (
 )
 
 from ctrlbox.analysis.experiment import load_experiment
-from ctrlbox.analysis.grid import lock_cell, running_marker, unlock_cell
+from ctrlbox.analysis.grid.cells import lock_cell, running_marker, unlock_cell
 
 psutil = pytest.importorskip("psutil")
 
@@ -235,7 +235,7 @@ def test_the_lock_is_exclusive_and_goes_with_its_process(tmp_path):
         [
             sys.executable, "-c",
             "import sys, time; from pathlib import Path; "
-            "from ctrlbox.analysis.grid import lock_cell; "
+            "from ctrlbox.analysis.grid.cells import lock_cell; "
             "lock_cell(Path(sys.argv[1])); print('locked', flush=True); time.sleep(60)",
             str(ckpt),
         ],
@@ -243,7 +243,7 @@ def test_the_lock_is_exclusive_and_goes_with_its_process(tmp_path):
     )  # fmt: skip
     try:
         assert holder.stdout.readline().strip() == "locked"
-        from ctrlbox.analysis.grid import CellBusyError
+        from ctrlbox.analysis.grid.cells import CellBusyError
 
         with pytest.raises(CellBusyError) as busy:
             lock_cell(ckpt)

@@ -1,6 +1,6 @@
 """Provenance of grid results: ``grid run`` refuses code with uncommitted changes unless told,
 and ``grid verify`` retrains a cell from what its result records and judges the returns by a
-stated rule (analysis/provenance.py)."""
+stated rule (analysis/grid/verify.py)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from clitools import ctrlbox, env_wide
 
-from ctrlbox.analysis import provenance as pv
+from ctrlbox.analysis.grid import verify as pv
 from ctrlbox.learned.train import DEFAULT_PRECISION, resolve_precision
 
 _USED = resolve_precision(DEFAULT_PRECISION, "cpu")[0]

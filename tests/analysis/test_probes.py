@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from ctrlbox.analysis.probes import PROBE_SEED, window_vs_streaming
+from ctrlbox.analysis.grid.probes import PROBE_SEED, window_vs_streaming
 from ctrlbox.learned.checkpoint import save_checkpoint
 from ctrlbox.learned.models import make_model
 from ctrlbox.learned.train import evaluate_checkpoint

@@ -128,7 +128,7 @@ def make_report(
     tmp_path, keep=lambda cell_id: True, bf16=(), extra="", extra_means=(), paper_values=PAPER
 ):
     """``extra``: more experiment text; ``extra_means``: (cell id, mean) of its cells, fp32."""
-    from ctrlbox.analysis.report import build_report, read_inputs
+    from ctrlbox.analysis.report.build import build_report, read_inputs
 
     exp_path = tmp_path / "exp.toml"
     exp_path.write_text(EXPERIMENT + extra)
@@ -267,7 +267,7 @@ def test_a_cell_trained_only_in_bf16_is_shown_marked_and_one_in_both_in_the_defa
 
 
 def test_the_conclusion_says_where_the_target_return_moves_the_return(tmp_path):
-    from ctrlbox.analysis.report import build_report, read_inputs
+    from ctrlbox.analysis.report.build import build_report, read_inputs
 
     make_report(tmp_path)  # writes the experiment and results
     probes = tmp_path / "results" / "cpu" / "probes"
@@ -299,8 +299,8 @@ def test_the_conclusion_says_where_the_target_return_moves_the_return(tmp_path):
 
 def test_the_rig_table_holds_each_seed_an_interval_over_seeds_and_what_is_missing(tmp_path):
     from ctrlbox.analysis.records import RIG_FORMAT
-    from ctrlbox.analysis.report import read_inputs
-    from ctrlbox.analysis.report_tables import rig_table
+    from ctrlbox.analysis.report.build import read_inputs
+    from ctrlbox.analysis.report.tables import rig_table
 
     exp_path = tmp_path / "exp.toml"
     exp_path.write_text(

@@ -126,7 +126,7 @@ def write_result(folder: Path, exp, cell_id: str, mean: float, commit="abc123", 
 
 def make(tmp_path, cells=None, extra_cells=(), budget_paper=(), dirty=(), allow_dirty=()):
     """Write the cells (group id -> per-seed means), build the report; its text and Inputs."""
-    from ctrlbox.analysis.report import build_report, read_inputs
+    from ctrlbox.analysis.report.build import build_report, read_inputs
 
     (tmp_path / "exp.toml").write_text(EXPERIMENT)
     exp = load_experiment(tmp_path / "exp.toml")
@@ -164,7 +164,7 @@ def line_of(text: str, *needles: str) -> str:
 def test_welch_is_scipys_unequal_variance_test_and_says_not_significant():
     from scipy import stats as st
 
-    from ctrlbox.analysis.stats import welch
+    from ctrlbox.analysis.report.stats import welch
 
     dlstm, dt = [2.707, 4.508, 5.987], [0.723, 0.883, 0.956]
     w = welch(dlstm, dt)
@@ -180,7 +180,7 @@ def test_welch_is_scipys_unequal_variance_test_and_says_not_significant():
 
 
 def test_an_effect_is_paired_seed_against_seed():
-    from ctrlbox.analysis.stats import paired
+    from ctrlbox.analysis.report.stats import paired
 
     release = {0: 0.741, 1: 0.673, 2: 0.678}
     paper = {0: 0.723, 1: 0.883, 2: 0.956}
@@ -194,7 +194,7 @@ def test_an_effect_is_paired_seed_against_seed():
 
 
 def test_seed_counts_use_the_hold_and_fall_thresholds():
-    from ctrlbox.analysis.stats import seed_state, seed_text
+    from ctrlbox.analysis.report.stats import seed_state, seed_text
 
     assert seed_text({0: 5.987, 1: 5.988, 2: 5.480}) == (
         "holds on 2, neither on 1 of 3 seeds (5.987, 5.988, 5.480)"
@@ -333,7 +333,7 @@ def _fake(latency=(), probes=None):
 
 
 def test_the_inference_claim_reads_every_runtime():
-    from ctrlbox.analysis.report_claims import CONDITIONAL, REPRODUCED, claim_dlstm_faster
+    from ctrlbox.analysis.report.claims import CONDITIONAL, REPRODUCED, claim_dlstm_faster
 
     rows = [
         {"model": "dt", "runtime": "torch", "p50_ms": 3.18},
@@ -350,7 +350,7 @@ def test_the_inference_claim_reads_every_runtime():
 
 
 def test_the_rtg_claim_follows_the_probes():
-    from ctrlbox.analysis.report_claims import CONDITIONAL, NOT_MEASURED, REPRODUCED, claim_rtg
+    from ctrlbox.analysis.report.claims import CONDITIONAL, NOT_MEASURED, REPRODUCED, claim_rtg
 
     def probe(dataset, model, means):
         cell = {"dataset": dataset, "model": model, "task": "stabilize", "seed": 0}

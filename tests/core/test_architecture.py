@@ -147,3 +147,22 @@ def test_no_module_imports_a_private_name_from_another():
     """A name one module shares with another is public (no leading underscore): what a room
     offers its neighbours is visible in its names."""
     assert private_imports() == []
+
+
+def test_the_grid_and_the_report_do_not_import_each_other():
+    """analysis/grid makes the result files and analysis/report reads them; what both need (the
+    experiment file, the files' formats, paths and readers) lives in analysis/ itself, so the
+    report can be read, or rebuilt, without the machinery that trains cells."""
+    edges = graph()
+    sides = ("ctrlbox.analysis.grid", "ctrlbox.analysis.report")
+    crossing = sorted(
+        f"{m} -> {t}"
+        for m, targets in edges.items()
+        for t in targets
+        for side, other in (sides, sides[::-1])
+        if m.startswith(side) and t.startswith(other)
+    )
+    assert not crossing, crossing
+    shared = [m for m in edges if m.startswith("ctrlbox.analysis.") and not m.startswith(sides)]
+    upward = sorted(f"{m} -> {t}" for m in shared for t in edges[m] if t.startswith(sides))
+    assert not upward, upward

@@ -30,6 +30,8 @@ def test_built_wheel_holds_and_imports_the_subpackages(tmp_path):
         "ctrlbox/hw/__init__.py",
         "ctrlbox/learned/__init__.py",
         "ctrlbox/analysis/__init__.py",
+        "ctrlbox/analysis/grid/commands.py",
+        "ctrlbox/analysis/report/build.py",
         "ctrlbox/model/furuta.xml",
         "ctrlbox/cli.py",
     ):
@@ -48,6 +50,7 @@ def test_built_wheel_holds_and_imports_the_subpackages(tmp_path):
     )
     code = (
         "import ctrlbox, ctrlbox.hw, ctrlbox.learned, ctrlbox.analysis, ctrlbox.model.mujoco_twin;"
+        "import ctrlbox.analysis.grid.commands, ctrlbox.analysis.report.command;"
         f"assert ctrlbox.__file__.startswith({str(site)!r}), ctrlbox.__file__;"
         "from ctrlbox.model.mujoco_twin import load_xml; assert '<mujoco' in load_xml()"
     )

@@ -241,10 +241,10 @@ def test_datasets_marks_a_truncated_or_incomplete_dataset_as_damaged(tmp_path):
 
 
 def test_progress_off_a_terminal_is_a_line_per_ten_percent(monkeypatch, capsys):
-    from ctrlbox import cli_output
+    from ctrlbox import console
 
-    monkeypatch.setattr(cli_output, "PROGRESS_QUIET_S", 0.0)
-    update = cli_output._progress_lines("training", 200, {"loss": ".3f"})
+    monkeypatch.setattr(console, "PROGRESS_QUIET_S", 0.0)
+    update = console._progress_lines("training", 200, {"loss": ".3f"})
     for n in range(1, 201):
         update(n, loss=1.0 / n)
     lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("training")]

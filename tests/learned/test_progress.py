@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from ctrlbox import cli_output
+from ctrlbox import console
 
 
 class Clock:
@@ -18,8 +18,8 @@ class Clock:
 @pytest.fixture
 def clock(monkeypatch):
     c = Clock()
-    monkeypatch.setattr(cli_output.time, "monotonic", c)
-    monkeypatch.delenv(cli_output.PROGRESS_EVERY_ENV, raising=False)
+    monkeypatch.setattr(console.time, "monotonic", c)
+    monkeypatch.delenv(console.PROGRESS_EVERY_ENV, raising=False)
     return c
 
 
@@ -29,7 +29,7 @@ def lines_of(capsys, label: str) -> list[str]:
 
 def test_a_paced_bar_prints_every_ten_seconds_with_the_epochs_and_the_runs_time_left(clock, capsys):
     # 2 epochs of 1000 steps at 5 steps/s: an epoch is 200 s, the run 400 s.
-    with cli_output.progress_bar(
+    with console.progress_bar(
         "training", 2000, fields={"loss": ".3f"}, every_s=10.0, rate="steps", part=("epoch", 1000)
     ) as update:
         clock.now += 3.0  # loading the dataset: not the training's pace
@@ -49,7 +49,7 @@ def test_a_paced_bar_prints_every_ten_seconds_with_the_epochs_and_the_runs_time_
 
 
 def test_a_resumed_run_measures_its_pace_from_where_it_resumed(clock, capsys):
-    with cli_output.progress_bar("training", 100, every_s=5.0, rate="steps") as update:
+    with console.progress_bar("training", 100, every_s=5.0, rate="steps") as update:
         for step in range(61, 101):  # resumed at step 60: 40 steps, one a second
             clock.now += 1.0
             update(step)
@@ -59,15 +59,15 @@ def test_a_resumed_run_measures_its_pace_from_where_it_resumed(clock, capsys):
 
 
 def test_the_environment_sets_how_often_and_short_jobs_print_nothing(clock, capsys, monkeypatch):
-    monkeypatch.setenv(cli_output.PROGRESS_EVERY_ENV, "60")
-    with cli_output.progress_bar("PPO timesteps", 10_000, every_s=10.0, rate="steps") as update:
+    monkeypatch.setenv(console.PROGRESS_EVERY_ENV, "60")
+    with console.progress_bar("PPO timesteps", 10_000, every_s=10.0, rate="steps") as update:
         for n in range(100, 10_001, 100):  # 100 s, 100 steps/s
             clock.now += 1.0
             update(n)
     lines = lines_of(capsys, "PPO timesteps")
     # a line each 10 % (a 10 s apart) plus none for the 60 s: ten lines, all with a rate
     assert len(lines) == 10 and all("100 steps/s" in x for x in lines), lines
-    with cli_output.progress_bar("quick", 10, every_s=10.0, rate="steps") as update:
+    with console.progress_bar("quick", 10, every_s=10.0, rate="steps") as update:
         for n in range(1, 11):
             clock.now += 0.1  # a second in all: under the quiet time
             update(n)
@@ -75,7 +75,7 @@ def test_the_environment_sets_how_often_and_short_jobs_print_nothing(clock, caps
 
 
 def test_a_bar_without_the_new_options_prints_as_before(clock, capsys):
-    with cli_output.progress_bar("episodes", 100) as update:
+    with console.progress_bar("episodes", 100) as update:
         for n in range(1, 101):
             clock.now += 1.0
             update(n)
@@ -85,7 +85,7 @@ def test_a_bar_without_the_new_options_prints_as_before(clock, capsys):
 
 
 def test_durations_read_as_a_person_reads_them():
-    assert cli_output.duration(42.4) == "42 s"
-    assert cli_output.duration(425) == "7 min 05 s"
-    assert cli_output.duration(7380) == "2 h 03 min"
-    assert cli_output.duration(float("inf")) == "?"
+    assert console.duration(42.4) == "42 s"
+    assert console.duration(425) == "7 min 05 s"
+    assert console.duration(7380) == "2 h 03 min"
+    assert console.duration(float("inf")) == "?"

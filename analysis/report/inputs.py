@@ -72,7 +72,7 @@ def _read_json_folder(
 def read_inputs(
     experiment: Experiment, results_dir: Path, budget: str, paper_values: Path = PAPER_VALUES
 ) -> Inputs:
-    from ctrlbox.analysis.grid import run_folder
+    from ctrlbox.analysis.result_files import run_folder
     from ctrlbox.learned.train import DEFAULT_PRECISION
 
     damaged: dict[Path, str] = {}

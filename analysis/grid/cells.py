@@ -7,7 +7,7 @@ a cell whose result exists is skipped (``force`` trains it again). A cell is loc
 trains (an exclusive ``flock`` on ``RUNS/BUDGET/.CELL.running``, which holds the trainer's pid):
 a second grid on the same folders skips it, naming that pid, and trains the others.
 
-Engines (analysis/grid_engines.py): ``local`` runs the cells on a process pool of ``workers``
+Engines (analysis/grid/engines.py): ``local`` runs the cells on a process pool of ``workers``
 processes (spawned, one torch thread each); ``ray`` makes each cell a Ray task (``num_cpus=1``,
 ``num_gpus=1`` on CUDA), on a local Ray (``ray.init(num_cpus=workers)``, listening on 127.0.0.1
 only) or on the cluster at ``ray_address``. A cell is the same function on both, and on the CPU
@@ -29,6 +29,7 @@ from typing import Any
 
 from ctrlbox.analysis.experiment import Budget, Cell, DatasetSpec, Experiment
 from ctrlbox.analysis.records import RESULT_FORMAT, code_version, dataset_sha256
+from ctrlbox.analysis.result_files import result_path, run_folder
 from ctrlbox.atomic import write_json
 
 
@@ -63,16 +64,6 @@ class CellJob:
 
 
 # ---------------------------------------------------------------------- paths and state
-
-
-def run_folder(budget: Budget, precision: str = "fp32") -> str:
-    """``BUDGET``, or ``BUDGET-PRECISION`` for a precision other than fp32: a cell trained in
-    bf16 is another measurement than the same cell in fp32, and gets its own file."""
-    return budget.name if precision == "fp32" else f"{budget.name}-{precision}"
-
-
-def result_path(results: Path, budget: Budget, cell: Cell, precision: str = "fp32") -> Path:
-    return results / run_folder(budget, precision) / f"{cell.id}.json"
 
 
 def checkpoint_path(runs: Path, budget: Budget, cell: Cell, precision: str = "fp32") -> Path:
@@ -318,7 +309,7 @@ class _Progress:
     def pace(self, step: int, now: float) -> str:
         """``, 2.1 steps/s, ~29 min 10 s left`` from the steps this process trained (a resumed
         cell counts only those), or nothing before there are any."""
-        from ctrlbox.cli_output import duration
+        from ctrlbox.console import duration
 
         step0, t0 = self.first[0]
         if step <= step0 or now <= t0:

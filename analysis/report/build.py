@@ -2,11 +2,11 @@
 
 ``ctrlbox report`` reads the experiment file (which cells exist), the grid's result files, the
 datasets' statistics, the optional probe, latency and rig files, and the paper's values
-(``analysis/paper_values.toml``) (:mod:`~ctrlbox.analysis.report_inputs`), and writes
+(``analysis/paper_values.toml``) (:mod:`~ctrlbox.analysis.report.inputs`), and writes
 ``OUT/REPORT.md`` and ``OUT/figures/*.png`` in seconds. A cell without a result file is printed
 as *missing*; nothing is estimated or filled in. The tables are in
-:mod:`~ctrlbox.analysis.report_tables`; the conclusion, derived from the numbers by the rules
-stated next to it, in :mod:`~ctrlbox.analysis.report_conclusion`.
+:mod:`~ctrlbox.analysis.report.tables`; the conclusion, derived from the numbers by the rules
+stated next to it, in :mod:`~ctrlbox.analysis.report.conclusion`.
 """
 
 from __future__ import annotations
@@ -14,11 +14,11 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from ctrlbox.analysis import figures
-from ctrlbox.analysis.report_claims import answer_section, claims_table
-from ctrlbox.analysis.report_conclusion import FAILS, HOLDS, budget_phrase, conclusion
-from ctrlbox.analysis.report_inputs import LATENCY_FILE, Inputs, read_inputs
-from ctrlbox.analysis.report_tables import (
+from ctrlbox.analysis.report import figures
+from ctrlbox.analysis.report.claims import answer_section, claims_table
+from ctrlbox.analysis.report.conclusion import FAILS, HOLDS, budget_phrase, conclusion
+from ctrlbox.analysis.report.inputs import LATENCY_FILE, Inputs, read_inputs
+from ctrlbox.analysis.report.tables import (
     dataset_table,
     labels_table,
     noise_data,
@@ -368,7 +368,7 @@ def build_report(inp: Inputs, out: Path) -> Path:
         "",
         "Does the transformer matter, does DT's timestep embedding, does the data, does the "
         f"budget: one answer an environment and one overall, {budget_phrase(inp)}, each by the "
-        "rules of `analysis/report_claims.py` (per seed: a seed holds at ≥ "
+        "rules of `analysis/report/claims.py` (per seed: a seed holds at ≥ "
         f"{HOLDS}, falls below {FAILS}; two models compared over seeds by Welch's t-test, "
         "*not significant* where p ≥ 0.05; effects paired seed against seed):",
         "",

@@ -37,7 +37,7 @@ from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from ctrlbox.analysis.grid import CellJob
+    from ctrlbox.analysis.grid.cells import CellJob
 
 PARENT_POLL_S = 1.0  # a pool worker checks its parent this often
 WATCHDOG_POLL_S = 0.5  # the watchdog notes the grid's descendants this often
@@ -62,8 +62,8 @@ def run_jobs(
     """Run ``jobs``; ``on_done(job, result, error)`` as each finishes. A failed cell is reported
     with its error and the others go on; a cell that another grid trains, or finished meanwhile,
     is reported with the result ``{"skipped": why}``. ``pack``: up to that many cells of one
-    shape train in one worker as one ensemble (:func:`ctrlbox.analysis.grid.pack_jobs`); a pack's
-    cells finish together, and a failed pack reports its error for each."""
+    shape train in one worker as one ensemble (:func:`~ctrlbox.analysis.grid.cells.pack_jobs`);
+    a pack's cells finish together, and a failed pack reports its error for each."""
     done: list[tuple[CellJob, dict[str, Any] | None, str | None]] = []
 
     def finish(job: CellJob, result: dict[str, Any] | None, error: str | None) -> None:
@@ -75,7 +75,7 @@ def run_jobs(
         return done
     if engine not in ("local", "ray"):
         raise ValueError(f"unknown engine {engine!r}; valid engines: local, ray")
-    from ctrlbox.analysis.grid import pack_jobs
+    from ctrlbox.analysis.grid.cells import pack_jobs
 
     packs = pack_jobs(jobs, pack)
     with _watchdog():
@@ -108,7 +108,7 @@ def _run_local(packs: list[tuple[CellJob, ...]], workers: int, finish: Done) -> 
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    from ctrlbox.analysis.grid import run_pack
+    from ctrlbox.analysis.grid.cells import run_pack
 
     # Workers are started by submit(), in this (the main) thread: the kernel's parent-death
     # signal is tied to the thread that started a process.
@@ -174,7 +174,7 @@ def _run_ray(
             "--engine ray needs Ray, which is not installed: pip install 'ctrlbox[analysis]' "
             "(or use --engine local)"
         ) from None
-    from ctrlbox.analysis.grid import run_pack
+    from ctrlbox.analysis.grid.cells import run_pack
 
     with _local_ray(workers) if not ray_address else _cluster_ray(ray_address) as ray:
         gpus = 1 if packs[0][0].device == "cuda" else 0

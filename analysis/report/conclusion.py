@@ -5,8 +5,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from ctrlbox.analysis.report_inputs import Inputs
-from ctrlbox.analysis.report_tables import noise_data, table_groups
+from ctrlbox.analysis.report.inputs import Inputs
+from ctrlbox.analysis.report.stats import (
+    FAILS,
+    HOLDS,
+    ahead,
+    paired,
+    seed_state,
+    seed_text,
+    welch,
+)
+from ctrlbox.analysis.report.tables import noise_data, table_groups
 from ctrlbox.analysis.results_table import (
     MODEL_NAMES,
     TASK_NAMES,
@@ -15,15 +24,6 @@ from ctrlbox.analysis.results_table import (
     group_cells,
     paper_number,
     paper_value,
-)
-from ctrlbox.analysis.stats import (
-    FAILS,
-    HOLDS,
-    ahead,
-    paired,
-    seed_state,
-    seed_text,
-    welch,
 )
 
 __all__ = ["FAILS", "HOLDS", "budget_phrase", "conclusion", "earlier_answer_sigmas"]

@@ -1,5 +1,5 @@
 """``ctrlbox grid probe | rig | ship``: what is done with finished cells (registered on the
-``grid`` command group by analysis/grid_cli.py)."""
+``grid`` command group by analysis/grid/commands.py)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
-from ctrlbox.analysis.grid_options import (
+from ctrlbox.analysis.grid.options import (
     BudgetOpt,
     FileArg,
     OnlyOpt,
@@ -22,7 +22,7 @@ from ctrlbox.analysis.grid_options import (
     select_or_fail,
     shown_only,
 )
-from ctrlbox.cli_output import duration, err_console, fail
+from ctrlbox.console import duration, err_console, fail
 from ctrlbox.learned.train import DEFAULT_PRECISION
 
 
@@ -52,9 +52,9 @@ def probe_cmd(
     Needs the cells' checkpoints in RUNS; writes RESULTS/BUDGET/probes/CELL.json.
     Example: ctrlbox grid probe experiments/paper.toml --only expert
     """
-    from ctrlbox.analysis.grid import finished_cell, run_folder
-    from ctrlbox.analysis.probes import probe_cell
-    from ctrlbox.analysis.result_files import DamagedFileError, load_probe
+    from ctrlbox.analysis.grid.cells import finished_cell
+    from ctrlbox.analysis.grid.probes import probe_cell
+    from ctrlbox.analysis.result_files import DamagedFileError, load_probe, run_folder
     from ctrlbox.controllers.base import ControllerError
     from ctrlbox.learned.checkpoint import CheckpointError
 
@@ -146,7 +146,8 @@ def train_hint(
     trains those cells and no other (``flags``, the user's ``--only``, where they select exactly
     these; else an ``--only`` a cell), with --force where a cell has its result but no checkpoint
     (the checkpoints are not committed: a fresh clone has the results alone)."""
-    from ctrlbox.analysis.grid import read_result, result_path
+    from ctrlbox.analysis.grid.cells import read_result
+    from ctrlbox.analysis.result_files import result_path
     from ctrlbox.learned.choices import PRECISIONS
 
     have_result = [
@@ -206,9 +207,10 @@ def rig_cmd(
     """
     from concurrent.futures import ThreadPoolExecutor
 
-    from ctrlbox.analysis.grid import finished_cell
+    from ctrlbox.analysis.experiment import row_seeds
+    from ctrlbox.analysis.grid.cells import finished_cell
+    from ctrlbox.analysis.grid.rig import read_row, run_row, write_row
     from ctrlbox.analysis.result_files import DamagedFileError
-    from ctrlbox.analysis.rig import read_row, row_seeds, run_row, write_row
 
     experiment, chosen = load_with_budget(file, budget)
     rows = [r for r in experiment.rig if not only or any(o in r["row"] for o in only)]
@@ -329,7 +331,7 @@ def ship_cmd(
 
     Example: ctrlbox grid ship experiments/pretrained.toml   (after its grid run; make pretrained)
     """
-    from ctrlbox.analysis.grid import finished_cell
+    from ctrlbox.analysis.grid.cells import finished_cell
     from ctrlbox.learned.checkpoint import CheckpointError
     from ctrlbox.learned.pretrained import PRETRAINED_DIR, PretrainedError, ship
 
@@ -406,8 +408,8 @@ def verify_cmd(
     from rich.markup import escape
     from rich.table import Table
 
-    from ctrlbox.analysis import provenance as pv
-    from ctrlbox.analysis.grid import CellJob, read_result, result_path, run_cell
+    from ctrlbox.analysis.grid import verify as pv
+    from ctrlbox.analysis.grid.cells import CellJob, read_result, run_cell
     from ctrlbox.analysis.records import (
         changed_code,
         code_version,
@@ -415,6 +417,7 @@ def verify_cmd(
         dataset_sha256,
         head_commit,
     )
+    from ctrlbox.analysis.result_files import result_path
     from ctrlbox.learned.datasets import DatasetError
     from ctrlbox.learned.train import PRECISIONS, resolve_device, resolve_precision
 

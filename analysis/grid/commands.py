@@ -17,13 +17,13 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
-from ctrlbox.analysis.grid_cells_cli import (  # on finished cells
+from ctrlbox.analysis.grid.finished import (  # on finished cells
     probe_cmd,
     rig_cmd,
     ship_cmd,
     verify_cmd,
 )
-from ctrlbox.analysis.grid_options import (
+from ctrlbox.analysis.grid.options import (
     BudgetOpt,
     FileArg,
     OnlyOpt,
@@ -35,7 +35,7 @@ from ctrlbox.analysis.grid_options import (
     only_flags,
     select_or_fail,
 )
-from ctrlbox.cli_output import err_console, fail
+from ctrlbox.console import err_console, fail
 from ctrlbox.learned.train import DEFAULT_PRECISION, PRECISIONS
 
 # Cells a worker trains at once as one ensemble (``grid run --pack``), where they share a shape.
@@ -67,7 +67,7 @@ def datasets_cmd(
     Example: ctrlbox grid datasets experiments/paper.toml
     """
     from ctrlbox.analysis.dataset_stats import write_dataset_stats
-    from ctrlbox.analysis.grid import collect_command, datasets_in_order
+    from ctrlbox.analysis.grid.cells import collect_command, datasets_in_order
     from ctrlbox.analysis.records import dataset_sha256
     from ctrlbox.analysis.result_files import DamagedFileError, load_dataset_stats
     from ctrlbox.learned.datasets import DatasetError, dataset_info
@@ -169,9 +169,9 @@ def run_cmd(
 
     from rich.markup import escape
 
-    from ctrlbox.analysis.grid import make_jobs, unwritable_folder
-    from ctrlbox.analysis.grid_engines import EngineError, run_jobs
-    from ctrlbox.cli_output import exit_on_sigterm
+    from ctrlbox.analysis.grid.cells import make_jobs, unwritable_folder
+    from ctrlbox.analysis.grid.engines import EngineError, run_jobs
+    from ctrlbox.console import exit_on_sigterm
     from ctrlbox.learned.train import resolve_device, resolve_precision
 
     if workers < 1:  # typer's min=1 says so first on the command line
@@ -230,7 +230,7 @@ def run_cmd(
             f"[yellow]note:[/] --workers {workers} is more than the {cores} cores here: the cells "
             "share them (each trains on one thread)"
         )
-    from ctrlbox.analysis.grid import pack_jobs
+    from ctrlbox.analysis.grid.cells import pack_jobs
 
     packs = pack_jobs(jobs, pack)
     packed = f" in {len(packs)} packs (--pack {pack})" if len(packs) < len(jobs) else ""
@@ -315,7 +315,7 @@ def status_cmd(
     from rich import box
     from rich.table import Table
 
-    from ctrlbox.analysis.grid import cell_state
+    from ctrlbox.analysis.grid.cells import cell_state
 
     experiment, chosen = load_with_budget(file, budget)
     cells = select_or_fail(experiment, only, file)

@@ -27,18 +27,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from ctrlbox.analysis.report_conclusion import budget_phrase, earlier_answer_sigmas
-from ctrlbox.analysis.report_inputs import Inputs
-from ctrlbox.analysis.report_tables import md_table, noise_data
-from ctrlbox.analysis.results_table import (
-    MODEL_NAMES,
-    TASK_NAMES,
-    Group,
-    action_noise,
-    group_cells,
-    mean_ci,
-)
-from ctrlbox.analysis.stats import (
+from ctrlbox.analysis.report.conclusion import budget_phrase, earlier_answer_sigmas
+from ctrlbox.analysis.report.inputs import Inputs
+from ctrlbox.analysis.report.stats import (
     HOLDS,
     ahead,
     count_at_least,
@@ -46,6 +37,15 @@ from ctrlbox.analysis.stats import (
     seed_state,
     seed_text,
     welch,
+)
+from ctrlbox.analysis.report.tables import md_table, noise_data
+from ctrlbox.analysis.results_table import (
+    MODEL_NAMES,
+    TASK_NAMES,
+    Group,
+    action_noise,
+    group_cells,
+    mean_ci,
 )
 
 ENVIRONMENTS = ("stabilize", "swingup", "pendulum", "inverted-pendulum")
@@ -751,7 +751,7 @@ def claim_real_system(inp: Inputs) -> tuple[str, str]:
     swing-up with PD handover, take-over) reproduces the paper's DLSTM where some row's 95 %
     interval over seeds reaches the paper's value; DT's part is not measured where no DT row
     exists."""
-    from ctrlbox.analysis.report_tables import rig_seed
+    from ctrlbox.analysis.report.tables import rig_seed
 
     found: dict[str, dict[int, float]] = {}
     for r in inp.rig:

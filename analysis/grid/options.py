@@ -1,5 +1,5 @@
-"""The options and loaders the ``ctrlbox grid`` commands share (analysis/grid_cli.py and
-analysis/grid_cells_cli.py)."""
+"""The options and loaders the ``ctrlbox grid`` commands share (analysis/grid/commands.py and
+analysis/grid/finished.py)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from ctrlbox.cli_output import fail
+from ctrlbox.console import fail
 from ctrlbox.learned.choices import PRECISIONS
 
 FileArg = Annotated[Path, typer.Argument(help="Experiment file, e.g. experiments/paper.toml.")]

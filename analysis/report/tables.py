@@ -1,4 +1,4 @@
-"""The report's tables, as Markdown, from :class:`~ctrlbox.analysis.report_inputs.Inputs`.
+"""The report's tables, as Markdown, from :class:`~ctrlbox.analysis.report.inputs.Inputs`.
 
 Each table prints *missing* for a cell without a result file; nothing is estimated.
 """
@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ctrlbox.analysis.report_inputs import Inputs
+from ctrlbox.analysis.report.inputs import Inputs
 from ctrlbox.analysis.results_table import (
     DIRTY_MARK,
     MISSING,
@@ -252,7 +252,8 @@ def rig_table(inp: Inputs) -> str:
     """The experiment's rig rows, each seed of a row's cell a column entry; missing where no result
     file exists. Real-time quality beside the returns: the loop's deadline misses and the states
     the link lost, summed over the row's episodes."""
-    from ctrlbox.analysis.rig import row_seeds, shown_path
+    from ctrlbox.analysis.experiment import row_seeds
+    from ctrlbox.analysis.records import shown_path
 
     rows_of = inp.experiment.rig
     if not rows_of:

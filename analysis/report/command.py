@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from ctrlbox.cli_output import err_console, fail
+from ctrlbox.console import err_console, fail
 
 
 def report(
@@ -34,7 +34,7 @@ def report(
     instead. Example: ctrlbox report --out report
     """
     from ctrlbox.analysis.experiment import ExperimentError, load_experiment
-    from ctrlbox.analysis.report import build_report, read_inputs
+    from ctrlbox.analysis.report.build import build_report, read_inputs
 
     started = time.perf_counter()
     try:
