@@ -244,7 +244,11 @@ def _as_flags(message: str) -> str:
 
 # ---------------------------------------------------------------------------- --mcu
 FIRMWARE_DIR = Path(__file__).resolve().parent / "firmware"
-PLANT_FIELDS = ("g", "Rm", "km", "Dr", "Dp", "Mp", "Lp", "Lr", "Jr", "Jp")  # sim/plant.h
+# sim/plant.h's fields, in FurutaParams' names
+PLANT_FIELDS = (
+    *("g", "Rm", "km", "Dr", "Dp", "Mp", "Lp", "Lr", "Jr", "Jp"),
+    *("Cr", "Cp", "coulomb_speed"),
+)
 
 
 def build_firmware(settings: dict[str, str], targets: tuple[str, ...] = ("firmware", "bench")):

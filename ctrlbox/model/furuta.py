@@ -22,7 +22,8 @@ def furuta_xdot(params: FurutaParams, x: ca.SX, u: ca.SX) -> ca.SX:
     """Symbolic state derivative of the Furuta pendulum.
 
     State ``x = (theta, alpha, theta_dot, alpha_dot)`` with ``alpha = 0`` hanging, input ``u`` the
-    motor voltage in V. Inertias about the centre of mass, back-EMF included, no inductance.
+    motor voltage in V. Inertias about the centre of mass, back-EMF included, no inductance;
+    viscous damping, and Coulomb friction where the parameters have it (smooth: ``tanh``).
     """
     p = params
     c0, c1, c2, c3, c4 = p.coefficients
@@ -36,6 +37,12 @@ def furuta_xdot(params: FurutaParams, x: ca.SX, u: ca.SX) -> ca.SX:
     sin_2a = 2 * sa * ca_  # sin 2α from the sines already computed: fewer trig calls per step
     X = tau - p.Dr * theta_dot - (c1 * sin_2a * theta_dot * alpha_dot - c2 * sa * alpha_dot**2)
     Y = -p.Dp * alpha_dot - (-0.5 * c1 * sin_2a * theta_dot**2 + c4 * sa)
+    # Coulomb friction, smooth (FurutaParams.Cr, Cp): only where a rig has it, so that without
+    # it the expression, and every number computed from it, is the one without the terms.
+    if p.Cr:
+        X = X - p.Cr * ca.tanh(theta_dot / p.coulomb_speed)
+    if p.Cp:
+        Y = Y - p.Cp * ca.tanh(alpha_dot / p.coulomb_speed)
     theta_ddot = (c * X - b * Y) / d
     alpha_ddot = (a * Y - b * X) / d
     return ca.vertcat(theta_dot, alpha_dot, theta_ddot, alpha_ddot)

@@ -24,6 +24,9 @@ Modelling choices (documented in the XML as well):
 - Motor: ``tau = km (u - km theta_dot) / Rm``. A ``motor`` actuator with gear ``km/Rm`` and
   ``ctrlrange = ±voltage_limit`` takes the voltage; the back-EMF ``km²/Rm`` is added to the arm
   joint's viscous damping (``Dr + km²/Rm``); the pendulum joint has damping ``Dp``.
+- Coulomb friction (``Cr``, ``Cp``; none by default) is each joint's ``frictionloss``, MuJoCo's
+  dry friction, a constraint force of at most ``C``. The CasADi model's law is smooth
+  (``C tanh(ω / coulomb_speed)``): the two agree while a joint slides, not where it sticks.
 - Integrator: MuJoCo's classical RK4 (all forces explicit) at 0.5 ms by default, so that a
   comparison with the CasADi RK4 measures the model rather than the integrator.
 
@@ -112,6 +115,10 @@ def build_spec(params: FurutaParams | None = None) -> mujoco.MjSpec:
         )
     _set_linear_damping(theta, p.Dr + p.km**2 / p.Rm)
     _set_linear_damping(alpha, p.Dp)
+    # Coulomb friction: MuJoCo's dry friction (a soft constraint, no smoothing width), where the
+    # CasADi model has its smooth tanh law; both are ±C while a joint slides.
+    theta.frictionloss = p.Cr
+    alpha.frictionloss = p.Cp
     gear = np.zeros(6)
     gear[0] = p.km / p.Rm
     motor.gear = gear

@@ -39,6 +39,11 @@ class FurutaParams(values.Checked):
     Jr, Jp : moments of inertia about the centre of mass, kg·m² (default: thin rods, M·L²/12).
     voltage_limit : amplifier saturation, V.
     encoder_counts : encoder resolution, counts per revolution (both joints).
+    Cr, Cp : Coulomb (dry) friction torque of the arm and of the pendulum, N·m; 0 (the default)
+        for none. The model's law is smooth, ``C · tanh(ω / coulomb_speed)``, so that the
+        integrators and the linearization stay differentiable.
+    coulomb_speed : the smooth law's width, rad/s: below it the friction grows like a viscous
+        damping ``C / coulomb_speed``, above it the torque is ``±C`` to within 4 % (at 2×).
     """
 
     g: float = _positive(9.81)
@@ -54,6 +59,9 @@ class FurutaParams(values.Checked):
     Jp: float = _positive(None)  # type: ignore[assignment]
     voltage_limit: float = _positive(5.0)
     encoder_counts: int = values.field(2048, 4, 2**24)
+    Cr: float = values.field(0.0, 0.0, 1.0)
+    Cp: float = values.field(0.0, 0.0, 1.0)
+    coulomb_speed: float = values.field(0.01, 1e-6, 100.0)
 
     PRESETS: ClassVar[dict[str, dict[str, float]]] = {
         "paper": {},

@@ -521,10 +521,12 @@ static double wall_s(const struct timespec *t0) {
 }
 
 static void set_param(const char *kv) {
-    static const char *names[] = {"g", "Rm", "km", "Dr", "Dp", "Mp", "Lp", "Lr", "Jr", "Jp"};
-    double *fields[] = {&P.g, &P.Rm, &P.km, &P.Dr, &P.Dp, &P.Mp, &P.Lp, &P.Lr, &P.Jr, &P.Jp};
+    static const char *names[] = {"g",  "Rm", "km", "Dr", "Dp", "Mp", "Lp",
+                                  "Lr", "Jr", "Jp", "Cr", "Cp", "coulomb_speed"};
+    double *fields[] = {&P.g,  &P.Rm, &P.km, &P.Dr, &P.Dp, &P.Mp,           &P.Lp,
+                        &P.Lr, &P.Jr, &P.Jp, &P.Cr, &P.Cp, &P.coulomb_speed};
     const char *eq = strchr(kv, '=');
-    for (size_t i = 0; eq && i < 10; i++) {
+    for (size_t i = 0; eq && i < sizeof names / sizeof names[0]; i++) {
         if (strlen(names[i]) == (size_t)(eq - kv) && !strncmp(kv, names[i], eq - kv)) {
             char *end;
             *fields[i] = strtod(eq + 1, &end);
@@ -534,7 +536,7 @@ static void set_param(const char *kv) {
         }
     }
     fprintf(stderr, "bench: bad plant parameter %s (want NAME=NUMBER, NAME one of g Rm km Dr Dp "
-                    "Mp Lp Lr Jr Jp)\n", kv);
+                    "Mp Lp Lr Jr Jp Cr Cp coulomb_speed)\n", kv);
     exit(2);
 }
 

@@ -19,6 +19,10 @@ void plant_xdot(const plant_params_t *p, const double x[4], double u, double dx[
     double sin_2a = 2.0 * sa * ca;
     double X = tau - p->Dr * theta_dot - (c1 * sin_2a * theta_dot * alpha_dot - c2 * sa * alpha_dot * alpha_dot);
     double Y = -p->Dp * alpha_dot - (-0.5 * c1 * sin_2a * theta_dot * theta_dot + c4 * sa);
+    if (p->Cr != 0.0)
+        X -= p->Cr * tanh(theta_dot / p->coulomb_speed);
+    if (p->Cp != 0.0)
+        Y -= p->Cp * tanh(alpha_dot / p->coulomb_speed);
     dx[0] = theta_dot;
     dx[1] = alpha_dot;
     dx[2] = (c * X - b * Y) / d;

@@ -7,6 +7,7 @@
 
 typedef struct {
     double g, Rm, km, Dr, Dp, Mp, Lp, Lr, Jr, Jp;
+    double Cr, Cp, coulomb_speed; /* Coulomb friction, smooth: C tanh(w / coulomb_speed) */
 } plant_params_t;
 
 /* dx/dt at (x, u). */
