@@ -6,7 +6,7 @@
  *         [--duration S] [--rate HZ] [--rt-priority N] [--board rig|qube]
  *
  * `ctrlbox emulate --mcu` builds and starts it with the plant parameters of ctrlbox.FurutaParams
- * (all ten are required: the Python side is their one source).
+ * (all thirteen are required: the Python side is their one source).
  *
  * The rig: every 50 us of MCU time the plant takes one RK4 step with the voltage read back from
  * the driver's pins (Timer4's duty on PWM, DIR, EN; board.h), and the encoder pins get the
@@ -570,9 +570,9 @@ int main(int argc, char **argv) {
     }
     if (!elf)
         die("--elf FILE is required");
-    if (params_given < 10)
-        die("all ten plant parameters are required (-p g=... -p Rm=... ...; ctrlbox emulate "
-            "--mcu passes them from FurutaParams)");
+    if (params_given < 13)
+        die("all thirteen plant parameters are required (-p g=... -p Rm=... ...; ctrlbox "
+            "emulate --mcu passes them from FurutaParams)");
     if (strcmp(initial, "hanging") && strcmp(initial, "upright"))
         die("--initial must be hanging or upright");
     if (!(supply_v > 0) || !(counts_per_rev >= 1) || !(rate_hz > 0))
