@@ -24,6 +24,7 @@ from ctrlbox.console import (
     progress_bar,
 )
 from ctrlbox.doctor import doctor, version_line
+from ctrlbox.model.params import PARAMS_HELP
 
 app = typer.Typer(
     name="ctrlbox",
@@ -112,10 +113,7 @@ def run(
     ] = 1,
     params: Annotated[
         str,
-        typer.Option(
-            help="Plant parameters: a preset (paper, quanser) or a TOML file of them "
-            "(rig.toml: Mp = 0.030, ...)."
-        ),
+        typer.Option(help=PARAMS_HELP),
     ] = "paper",
     integrator: Annotated[str, typer.Option(help="Plant integrator: rk4 or euler.")] = "rk4",
     backend: Annotated[

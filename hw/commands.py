@@ -14,6 +14,7 @@ from typing import Annotated
 import typer
 
 from ctrlbox.hw.emulator_config import DEFAULT_WATCHDOG_MS
+from ctrlbox.model.params import PARAMS_HELP
 
 
 class McuBoard(StrEnum):
@@ -72,10 +73,7 @@ def emulate(
     ] = 5.0,
     params: Annotated[
         str,
-        typer.Option(
-            help="Plant parameters: a preset (paper, quanser) or a TOML file of them "
-            "(rig.toml: Mp = 0.030, ...)."
-        ),
+        typer.Option(help=PARAMS_HELP),
     ] = ("paper"),
     counts_per_rev: Annotated[
         int,

@@ -18,7 +18,7 @@ import numpy as np
 from ctrlbox.console import progress_bar
 from ctrlbox.controllers.base import ControlContext, Controller
 from ctrlbox.loop import simulate
-from ctrlbox.model import FurutaModel
+from ctrlbox.model import FurutaModel, FurutaParams
 from ctrlbox.results import EpisodeResult
 from ctrlbox.tasks import Task, get_task
 
@@ -72,11 +72,12 @@ class NoisyController:
 
 
 # ---------------------------------------------------------------------- batched rollouts
-def control_context(task: Task | str) -> ControlContext:
-    """What a controller of ``task`` is built with: the Furuta plant model and the control
-    period, or for a gym task no model (its controllers read their environment) and its dt."""
+def control_context(task: Task | str, params: FurutaParams | None = None) -> ControlContext:
+    """What a controller of ``task`` is built with: the Furuta plant model (of ``params``,
+    default the paper's rig) and the control period, or for a gym task no model (its controllers
+    read their environment) and its dt."""
     spec = get_task(task)
-    model = None if spec.is_gym else FurutaModel(backend="auto")
+    model = None if spec.is_gym else FurutaModel(params, backend="auto")
     return ControlContext(model=model, dt=spec.dt, task=spec.name)
 
 
@@ -88,6 +89,7 @@ def rollout(
     batch_size: int = 50,
     show_progress: bool = True,
     label: str = "episodes",
+    model: FurutaModel | None = None,
 ) -> list[EpisodeResult]:
     """``episodes`` episodes of ``controller`` on ``task``, ``batch_size`` at a time: on the
     simulated plant (Furuta tasks) or the task's gymnasium environments (gym tasks).
@@ -95,12 +97,18 @@ def rollout(
     A gym task's episodes hold as their actions what the environments got: the controller's
     actions clipped to the action space (a dataset's actions are valid actions of its
     environment); a Furuta task's hold the controller's commands (``applied`` has what the motor
-    got after the soft arm limit)."""
+    got after the soft arm limit). ``model``: the Furuta plant (default the paper's)."""
     spec = get_task(task)
     batch = min(batch_size, episodes)
     with progress_bar(label, episodes, show_progress) as set_done:
         result = simulate(
-            controller, spec, episodes, seed, batch, on_episode=lambda i, _: set_done(i + 1)
+            controller,
+            spec,
+            episodes,
+            seed,
+            batch,
+            on_episode=lambda i, _: set_done(i + 1),
+            model=model,
         )
     if result.stop_reason:
         raise RuntimeError(f"collection stopped: {result.stop_reason}")
@@ -121,8 +129,10 @@ def collect_classical(
     batch_size: int = 50,
     show_progress: bool = True,
     action_labels: str = "applied",
+    params: FurutaParams | None = None,
 ) -> list[EpisodeResult]:
-    """Episodes of the registered controller (or ``A+B`` handover) ``behavior`` on ``task``.
+    """Episodes of the registered controller (or ``A+B`` handover) ``behavior`` on ``task``, on
+    the plant of ``params`` (default the paper's rig; the controller is designed on it too).
 
     ``action_noise`` is the standard deviation (V) of Gaussian noise added to each command; its
     generator is seeded from ``seed`` apart from the start states. ``action_labels`` says which
@@ -139,10 +149,11 @@ def collect_classical(
 
     spec = get_task(task)
     check_controller(behavior, spec)
-    controller = make_controller(behavior, control_context(spec))
+    ctx = control_context(spec, params)
+    controller = make_controller(behavior, ctx)
     rng = np.random.default_rng([seed, 1])
     noisy = NoisyController(controller, action_noise, rng, keep_intended=action_labels != "applied")
-    result = rollout(noisy, task, episodes, seed, batch_size, show_progress)
+    result = rollout(noisy, task, episodes, seed, batch_size, show_progress, model=ctx.model)
     if action_labels == "applied":
         return result
     # The loop runs the episodes batch after batch, in order: one (B, T) block of commands each.

@@ -6,6 +6,7 @@ module only when one of them runs.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import sys
@@ -19,6 +20,7 @@ from typing import Annotated, Any, NoReturn
 import typer
 
 from ctrlbox.console import TaskName, check_number, fail, make_console
+from ctrlbox.model.params import PARAMS_HELP
 
 
 class Quality(StrEnum):
@@ -95,6 +97,7 @@ def collect(
         ),
     ] = None,
     batch_size: Annotated[int, typer.Option(min=1, help="Episodes simulated in parallel.")] = 50,
+    params: Annotated[str, typer.Option(help=PARAMS_HELP + " Furuta tasks only.")] = "paper",
     overwrite: Annotated[bool, typer.Option(help="Replace a dataset with the same id.")] = False,
     json_out: Annotated[
         bool, typer.Option("--json", help="Print the summary as JSON on the last line of stdout.")
@@ -136,9 +139,13 @@ def collect(
     if ppo_option and not ppo:
         fail("--ppo-option needs --behavior ppo")
     ppo_config = _ppo_config(task.value, ppo_envs, ppo_option)
+    plant = _plant(task.value, params)
     n_episodes = episodes or 200
     out = make_console(stderr=json_out)
     extra: dict[str, Any] = {"seed": seed}
+    if plant is not None:  # what the data were collected on, read back by `ctrlbox datasets`
+        extra["params_source"] = Path(params).name if params.endswith(".toml") else params
+        extra["params"] = dataclasses.asdict(plant)
     attachments: dict[str, Path] = {}
     cpu0, wall0 = time.process_time(), time.perf_counter()
     # Ctrl-C: the dataset is written atomically at the very end, so nothing of it exists yet.
@@ -165,6 +172,7 @@ def collect(
                         action_noise,
                         batch_size,
                         action_labels=action_labels.value,
+                        params=plant,
                     )
                 except ValueError as exc:  # ControllerError: e.g. a learned controller's options
                     fail(f"cannot build behaviour {behavior!r}: {exc}")
@@ -173,7 +181,7 @@ def collect(
                 if ppo_policy is None:
                     out.print(f"training PPO on {task.value} for {ppo_timesteps} steps ...")
                     policy, replay = ppo_mod.train_ppo(
-                        task.value, ppo_timesteps, seed, policy_dir, ppo_config
+                        task.value, ppo_timesteps, seed, policy_dir, ppo_config, params=plant
                     )
                 else:
                     policy_dir = _saved_policy(ppo_policy)
@@ -187,7 +195,7 @@ def collect(
                     data = replay
                 else:
                     data = ppo_mod.collect_ppo_expert(
-                        policy, task.value, n_episodes, seed, batch_size
+                        policy, task.value, n_episodes, seed, batch_size, params=plant
                     )
             extra["collect_cpu_s"] = round(time.process_time() - cpu0, 1)
             extra["collect_wall_s"] = round(time.perf_counter() - wall0, 1)
@@ -221,6 +229,22 @@ def collect(
     )
     if json_out:
         sys.stdout.write(json.dumps(summary) + "\n")
+
+
+def _plant(task: str, params: str) -> Any:
+    """The FurutaParams of ``--params`` for a Furuta task; None for a gym task, which refuses
+    any but the default (its physics are its environment's)."""
+    from ctrlbox.model import FurutaParams
+    from ctrlbox.tasks import get_task
+
+    if get_task(task).is_gym:
+        if params != "paper":
+            fail(f"--params: task {task!r} is a gymnasium environment with physics of its own")
+        return None
+    try:
+        return FurutaParams.preset(params)
+    except ValueError as exc:
+        fail(f"--params: {exc}")
 
 
 def _exit_now(code: int, message: str) -> NoReturn:

@@ -64,10 +64,17 @@ def collect_ppo_expert(
     seed: int = 0,
     batch_size: int = 50,
     show_progress: bool = True,
+    params: Any = None,
 ) -> list[EpisodeResult]:
-    """Deterministic rollouts of a trained PPO ``policy`` on ``task``, batched."""
+    """Deterministic rollouts of a trained PPO ``policy`` on ``task``, batched, on the plant of
+    ``params`` (a Furuta task's FurutaParams; default the paper's rig)."""
     controller = PolicyController(policy, task=task)
-    return rollout(controller, task, episodes, seed, batch_size, show_progress)
+    model = None
+    if params is not None:
+        from ctrlbox.model import FurutaModel
+
+        model = FurutaModel(params, backend="auto")
+    return rollout(controller, task, episodes, seed, batch_size, show_progress, model=model)
 
 
 # ---------------------------------------------------------------------- PPO
@@ -255,12 +262,14 @@ def train_ppo(
     out_dir: Path | str,
     config: PPOConfig | None = None,
     show_progress: bool = True,
+    params: Any = None,
 ) -> tuple[Any, list[dict[str, Any]]]:
     """Train PPO on ``task`` and save the policy in ``out_dir``; return it and the replay episodes.
 
     The replay episodes (dicts in the layout of :mod:`ctrlbox.learned.episodes`) hold every
     transition of training, ``model.num_timesteps`` of them. Without ``config``, the task's
-    settings (:func:`ppo_config_for`).
+    settings (:func:`ppo_config_for`). ``params``: a Furuta task's plant (FurutaParams; default the
+    paper's rig), given to its environments.
     """
     import torch
     from stable_baselines3 import PPO
@@ -275,6 +284,7 @@ def train_ppo(
         spec.env_id,
         n_envs=cfg.n_envs,
         seed=seed,
+        env_kwargs=None if params is None else {"params": params},
         wrapper_class=_reward_in_info,
         wrapper_kwargs={"scale": cfg.reward_scale},
     )

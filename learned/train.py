@@ -266,6 +266,7 @@ def evaluation_row(
         seed=10_000 + epoch,
         batch_size=eval_batch_size,
         options={"streaming": False},
+        params=run.info.get("params"),  # the plant the dataset was collected on
     )
     return {
         "epoch": epoch + 1,
@@ -377,10 +378,12 @@ def evaluate_checkpoint(
     handover: str | None = None,
     batch_size: int | None = None,
     options: dict[str, Any] | None = None,
+    params: Any = None,
 ) -> np.ndarray:
     """Returns of ``episodes`` simulated episodes of a checkpoint's policy, ``batch_size`` at a
     time (default: all at once; 1 runs them one after another, a forward pass per episode).
-    ``options`` go to the learned controller (e.g. ``{"streaming": True}``).
+    ``options`` go to the learned controller (e.g. ``{"streaming": True}``). ``params``: a Furuta
+    task's plant, FurutaParams or its fields as a dataset records them (default the paper's rig).
 
     A gym task (``pendulum``, ``inverted-pendulum``) runs on its gymnasium environments through
     the vector API (the ``gymnasium`` target); ``handover`` is for Furuta tasks.
@@ -389,7 +392,7 @@ def evaluate_checkpoint(
     from ctrlbox.controllers.handover import HandoverSupervisor
     from ctrlbox.learned.checkpoint import checkpoint_info
     from ctrlbox.loop import simulate
-    from ctrlbox.model import FurutaModel
+    from ctrlbox.model import FurutaModel, FurutaParams
     from ctrlbox.registry import make_controller
     from ctrlbox.tasks import get_task
 
@@ -397,7 +400,9 @@ def evaluate_checkpoint(
     spec = get_task(task)
     if spec.is_gym and handover is not None:
         raise ValueError(f"a handover works on the Furuta tasks, not on {spec.name!r}")
-    plant = None if spec.is_gym else FurutaModel(backend="auto")
+    if isinstance(params, dict):
+        params = FurutaParams(**params)
+    plant = None if spec.is_gym else FurutaModel(params, backend="auto")
     ctx = ControlContext(model=plant, dt=spec.dt, task=spec.name)
     controller = make_controller(  # threads=0: the trainer's thread setting stays
         kind,

@@ -13,6 +13,11 @@ import ctrlbox.values as values
 
 # The most a parameter file may hold (a few dozen lines are all it needs).
 MAX_PARAMS_BYTES = 64 * 1024
+# What --params takes, said once for every command that has it.
+PARAMS_HELP = (
+    "Plant parameters: a preset (paper, quanser) or a TOML file of them "
+    "(rig.toml: Mp = 0.030, Cr = 0.002, ...)."
+)
 
 
 def _positive(default: float | None) -> float:

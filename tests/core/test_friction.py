@@ -98,3 +98,28 @@ def test_a_parameter_file_with_friction_reads_back_and_bad_values_name_the_line(
     rig.write_text("coulomb_speed = 0\n")
     with pytest.raises(ValueError, match=r"rig.toml:1: coulomb_speed"):
         FurutaParams.preset(rig)
+
+
+def test_a_design_linearizes_without_the_dry_friction_and_then_holds_the_rig():
+    """The smooth law's slope at rest (C / coulomb_speed) is no damping the rig has: the
+    linearization a design uses leaves it out (the frictionless one, exactly), the full Jacobian
+    is there on request, and the LQR designed the default way holds a rig with friction."""
+    from ctrlbox.controllers.base import ControlContext
+    from ctrlbox.loop import simulate
+    from ctrlbox.registry import make_controller
+    from ctrlbox.tasks import get_task
+
+    p = FurutaParams(Cr=2e-3, Cp=1e-4)
+    model, free = FurutaModel(p), FurutaModel()
+    A, B = model.linearize(model.upright)
+    A0, B0 = free.linearize(free.upright)
+    np.testing.assert_array_equal(A, A0)
+    np.testing.assert_array_equal(B, B0)
+    A_dry, _ = model.linearize(model.upright, dry_friction=True)
+    extra = A_dry - A0  # the slope of C tanh(ω / w) at ω = 0, through the inverse mass matrix
+    assert np.abs(extra[2:, 2:]).max() > 100 * np.abs(A0[2:, 2:]).max()
+    task = get_task("stabilize")
+    lqr = make_controller("lqr", ControlContext(model=model, dt=task.dt, task=task.name))
+    result = simulate(lqr, task, 3, seed=0, batch_size=3, model=model)
+    assert all(ep.steps == task.horizon for ep in result.episodes)
+    assert min(float(ep.rewards.sum()) for ep in result.episodes) > 5.8

@@ -31,7 +31,18 @@ from pathlib import Path
 DEFAULT_TIMEOUT_S = 120.0
 SHELL_LANGS = ("bash", "sh", "shell", "console")
 COMMAND_WORDS = frozenset(
-    {"ctrlbox", "make", "nice", "python", "python3", "git", "pip", "mavlogdump.py", "rerun"}
+    {
+        "ctrlbox",
+        "make",
+        "nice",
+        "python",
+        "python3",
+        "git",
+        "pip",
+        "mavlogdump.py",
+        "rerun",
+        "printf",
+    }
 )
 TAG = re.compile(r"\[(long|hardware|needs|timeout|exit)(?::\s*([^\]]*))?\]")
 FENCE_OPEN = re.compile(r"^\s*(```+|~~~+)\s*([\w+-]*)")

@@ -300,3 +300,44 @@ def test_writing_many_episodes_shows_its_progress_and_keeps_minaris_metadata(mon
     assert data.storage.metadata["dataset_size"] == data.storage.get_size()
     back = ds.load_episodes("ctrlbox/swingup/many-v0")
     np.testing.assert_array_equal(back[29]["actions"], eps[29]["actions"])
+
+
+def test_collect_on_a_rigs_parameters_records_them_and_its_data_obey_that_plant(tmp_path):
+    """`collect --params rig.toml`: the expert runs on that rig's plant (and is designed on it),
+    the dataset says which, and its transitions are that plant's: each next state is the rig's
+    model stepped from the state with the voltage the plant got, not the paper's rig's."""
+    from ctrlbox import FurutaParams
+
+    rig = tmp_path / "rig.toml"
+    rig.write_text("Mp = 0.030\nLp = 0.16\nCr = 0.002\n")
+    app = typer.Typer()
+    app.command(name="collect")(collect)
+    app.command(name="datasets")(datasets)
+    runner = CliRunner()
+    args = ["collect", "--task", "stabilize", "--behavior", "lqr", "--episodes", "2"]
+    res = runner.invoke(app, [*args, "--name", "rig-data", "--params", str(rig)])
+    assert res.exit_code == 0, res.output
+    meta = ds.dataset_info("ctrlbox/stabilize/rig-data-v0")
+    assert meta["params_source"] == "rig.toml"
+    assert (meta["params"]["Mp"], meta["params"]["Lp"], meta["params"]["Cr"]) == (0.03, 0.16, 0.002)
+    rig_model = FurutaModel(FurutaParams.preset(rig), backend="vm")
+    paper_model = FurutaModel(backend="vm")
+    (ep, _) = ds.load_episodes("ctrlbox/stabilize/rig-data-v0")
+    x, volts = ep["states"], ep["infos"]["voltage"][1:, 0]
+    for t in range(0, len(volts), 50):
+        stepped = np.asarray(rig_model.step(x[t], volts[t], 0.004)).reshape(-1)
+        np.testing.assert_allclose(stepped, x[t + 1], rtol=0, atol=1e-9)
+    off = [
+        np.abs(np.asarray(paper_model.step(x[t], volts[t], 0.004)).reshape(-1) - x[t + 1]).max()
+        for t in range(0, 200, 50)
+    ]
+    assert max(off) > 1e-6  # the paper's rig would have moved otherwise
+    # the default plant is recorded too; a gym task and a bad file are refused in one line
+    res = runner.invoke(app, [*args, "--name", "paper-data"])
+    assert res.exit_code == 0, res.output
+    assert ds.dataset_info("ctrlbox/stabilize/paper-data-v0")["params_source"] == "paper"
+    res = runner.invoke(app, [*args, "--task", "pendulum", "--name", "g", "--params", str(rig)])
+    assert res.exit_code == 2 and "gymnasium environment" in res.output
+    rig.write_text("Mp = -1\n")
+    res = runner.invoke(app, [*args, "--name", "bad", "--params", str(rig)])
+    assert res.exit_code == 2 and "rig.toml:1: Mp must be > 0" in res.output

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -169,3 +170,27 @@ def test_a_learned_controller_runs_torch_on_one_thread_unless_told_otherwise(dat
     assert torch.get_num_threads() == 2  # left alone
     evaluate_checkpoint(out, "stabilize", episodes=1)
     assert torch.get_num_threads() == 2  # a trainer's evaluation keeps the trainer's setting
+
+
+def test_training_evaluates_on_the_plant_its_dataset_was_collected_on(tmp_path, monkeypatch):
+    """A dataset collected on another rig (its parameters in its metadata): the evaluation after
+    each epoch runs on that rig's plant, as `evaluate_checkpoint(params=...)` does, not on the
+    paper's, where the same checkpoint returns something else."""
+    from ctrlbox import FurutaParams
+    from ctrlbox.learned.collect import collect_classical
+    from ctrlbox.learned.datasets import dataset_info, write_dataset
+    from ctrlbox.learned.train import evaluate_checkpoint, train
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    rig = FurutaParams(Mp=0.05, Lp=0.2, Cr=1e-3)
+    episodes = collect_classical("stabilize", "lqr", 4, seed=0, show_progress=False, params=rig)
+    extra = {"params_source": "heavy.toml", "params": dataclasses.asdict(rig)}
+    write_dataset("ctrlbox/stabilize/heavy-v0", episodes, "stabilize", "lqr", "expert", extra)
+    assert dataset_info("ctrlbox/stabilize/heavy-v0")["params"]["Mp"] == 0.05
+    out = tmp_path / "bc"
+    curve = train(config("ctrlbox/stabilize/heavy-v0", out, model="bc", epochs=1))
+    kw = dict(episodes=2, seed=10_000, options={"streaming": False})
+    on_rig = evaluate_checkpoint(out, "stabilize", params=rig, **kw)
+    on_paper = evaluate_checkpoint(out, "stabilize", **kw)
+    assert curve[0]["return_mean"] == pytest.approx(float(np.mean(on_rig)), abs=1e-12)
+    assert abs(float(np.mean(on_rig)) - float(np.mean(on_paper))) > 1e-6
