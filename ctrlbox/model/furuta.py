@@ -131,24 +131,18 @@ class FurutaModel:
         xdot = furuta_xdot(self.params, x, u)
         self.f_xdot = ca.Function("xdot", [x, u], [xdot], ["x", "u"], ["xdot"])
         self.f_energy = ca.Function("energy", [x], [furuta_energy(self.params, x)], ["x"], ["E"])
-        self.f_jac = ca.Function(
-            "linearization",
-            [x, u],
-            [ca.jacobian(xdot, x), ca.jacobian(xdot, u)],
-            ["x", "u"],
-            ["A", "B"],
-        )
+
+        def jacobians(name: str, f: ca.SX) -> ca.Function:
+            return ca.Function(
+                name, [x, u], [ca.jacobian(f, x), ca.jacobian(f, u)], ["x", "u"], ["A", "B"]
+            )
+
+        self.f_jac = jacobians("linearization", xdot)
         # The linearization a design uses leaves the dry friction out (see :meth:`linearize`).
         self.f_jac_viscous = self.f_jac
         if self.params.Cr or self.params.Cp:
             viscous = furuta_xdot(self.params.replace(Cr=0.0, Cp=0.0), x, u)
-            self.f_jac_viscous = ca.Function(
-                "linearization_viscous",
-                [x, u],
-                [ca.jacobian(viscous, x), ca.jacobian(viscous, u)],
-                ["x", "u"],
-                ["A", "B"],
-            )
+            self.f_jac_viscous = jacobians("linearization_viscous", viscous)
         if integrator == "rk4":
             h = dt / self.substeps
             xn = x
