@@ -376,6 +376,7 @@ def evaluate(
         typer.Option("--option", "-o", help="Controller option KEY=VALUE (repeatable)."),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the start states.")] = 0,
+    params: Annotated[str, typer.Option(help=PARAMS_HELP)] = "paper",
     record: Annotated[Path | None, typer.Option(help="Save a Rerun recording (.rrd).")] = None,
     json_out: Annotated[
         bool, typer.Option("--json", help="Print the summary as JSON on the last line of stdout.")
@@ -397,6 +398,7 @@ def evaluate(
         episodes=episodes,
         batch_size=episodes,
         seed=seed,
+        params=params,
         record=record,
         json_out=json_out,
     )

@@ -84,3 +84,18 @@ def test_run_takes_a_parameter_file_and_refuses_a_bad_one_in_one_line(tmp_path):
         k: v for k, v in from_file.items() if k not in timing
     }
     assert preset["return_mean"] > 0
+
+
+def test_eval_takes_a_parameter_file_as_run_does(tmp_path):
+    """`eval --params`: the episodes run on the file's rig (another return than the paper's),
+    and a bad file is refused with its line."""
+    rig = tmp_path / "rig.toml"
+    rig.write_text("Mp = 0.05\nLp = 0.2\n")
+    args = ("eval", "-c", "lqr", "--task", "stabilize", "--episodes", "2", "--json")
+    runs = [ctrlbox(*args, *extra) for extra in ((), ("--params", str(rig)))]
+    assert all(r.returncode == 0 for r in runs), [r.stderr for r in runs]
+    paper, heavy = (json.loads(r.stdout.splitlines()[-1])["returns"] for r in runs)
+    assert paper != heavy and min(heavy) > 5.5  # held upright, on another plant
+    rig.write_text("Lp = 0\n")
+    p = ctrlbox(*args, "--params", str(rig))
+    assert p.returncode == 2 and "rig.toml:1: Lp must be > 0" in one_line_error(p)
