@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from hwtools import REALTIME
 
 import ctrlbox
 
@@ -117,6 +118,7 @@ ACT = {
 }
 
 
+@REALTIME  # against the emulator at 250 Hz: a stalled machine can stop the run early
 @pytest.mark.parametrize("mode", ["streaming", "window"])
 @pytest.mark.emulator_args("--initial", "upright")
 def test_one_control_step_enters_the_files_the_architecture_names(emulator, mode):
