@@ -61,7 +61,8 @@ def test_run_prints_a_summary_table():
     [
         (
             ["-c", "lqx"],
-            "valid controllers: bc, dlstm, dt, energy, invpend-lqr, lqr, mpc, pd, pendulum-energy",
+            "valid controllers: bc, dlstm, dt, energy, excite, invpend-lqr, lqr, mpc, pd, "
+            "pendulum-energy",
         ),
         (["-c", "lqr", "--handover", "xyz"], "valid controllers"),
         (["-c", "lqr", "--target", "moon"], "valid targets: "),
