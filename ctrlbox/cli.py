@@ -404,6 +404,57 @@ def evaluate(
     )
 
 
+@app.command(
+    context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
+    epilog="The target's flags are excite's too (e.g. --target hw --port /dev/ttyACM0), and -o "
+    "sets the signal's other options: f_low, f_high, period (chirp, multisine), prbs_bits, "
+    "prbs_hold (prbs), stabilizer (upright). `ctrlbox run -c excite` is the same controller.",
+)
+def excite(
+    ctx: typer.Context,
+    signal: Annotated[
+        str, typer.Option(help="chirp (log sweep), prbs (maximum-length sequence) or multisine.")
+    ] = "chirp",
+    amplitude: Annotated[float, typer.Option(help="Peak voltage of the signal, V.")] = 1.0,
+    duration: Annotated[float, typer.Option(min=0.004, help="Seconds of excitation.")] = 10.0,
+    around: Annotated[
+        str,
+        typer.Option(help="hanging: the signal alone; upright: added to the LQR's command."),
+    ] = "hanging",
+    target: Annotated[
+        str | None, typer.Option(help="Target to excite: sim (default) or hw.")
+    ] = None,
+    option: Annotated[
+        list[str] | None,
+        typer.Option("--option", "-o", help="Signal option KEY=VALUE (repeatable)."),
+    ] = None,
+    params: Annotated[str, typer.Option(help=PARAMS_HELP)] = "paper",
+    record: Annotated[Path | None, typer.Option(help="Save a Rerun recording (.rrd).")] = None,
+    json_out: Annotated[
+        bool, typer.Option("--json", help="Print the summary as JSON on the last line of stdout.")
+    ] = False,
+) -> None:
+    """Excite the plant with a known voltage signal, for identifying its parameters: the
+    `excite` controller through the normal loop (arm limit, zero volts on every exit, the
+    recording and, on hw, the .tlog).
+
+    Example: ctrlbox excite --signal prbs --amplitude 0.5 --duration 20 --record excite.rrd
+    """
+    task = TaskName.stabilize if around == "upright" else TaskName.swingup
+    signal_options = [f"signal={signal}", f"amplitude={amplitude!r}", f"around={around}"]
+    run(
+        ctx,
+        controller="excite",
+        task=task,
+        target=target,
+        option=[*signal_options, *(option or [])],
+        duration=duration,
+        params=params,
+        record=record,
+        json_out=json_out,
+    )
+
+
 # ------------------------------------------------- ctrlbox controllers, ctrlbox replay
 REPLAYER_GROUP = "ctrlbox.replayers"
 

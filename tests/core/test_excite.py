@@ -88,3 +88,22 @@ def test_around_hanging_the_command_is_the_signal_and_around_upright_the_lqr_plu
         lqr.reset(1)
         u_lqr = np.array([lqr(e.estimates[t][None])[0] for t in range(len(e.actions))])
         np.testing.assert_allclose(e.actions - u_lqr, np.resize(signal, len(e.actions)), atol=1e-12)
+
+
+def test_the_excite_command_runs_the_controller_and_refuses_a_bad_signal_in_one_line(tmp_path):
+    import json
+
+    from clitools import ctrlbox, one_line_error
+
+    rrd = tmp_path / "excite.rrd"
+    p = ctrlbox(
+        "excite", "--signal", "multisine", "--amplitude", "0.4", "--duration", "1",
+        "--record", str(rrd), "--json",
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    summary = json.loads(p.stdout.strip().splitlines()[-1])
+    assert summary["controller"] == "excite" and summary["steps"] == [250] and rrd.is_file()
+    p = ctrlbox("excite", "--signal", "sine")
+    assert p.returncode == 2 and "chirp, prbs, multisine" in one_line_error(p)
+    p = ctrlbox("excite", "--around", "upright", "-o", "stabilizer=nope")
+    assert p.returncode == 2 and "valid controllers" in one_line_error(p)
