@@ -12,6 +12,7 @@ import typer
 
 import ctrlbox.values as values
 from ctrlbox.console import (
+    JsonSummary,
     TaskName,
     check_number,
     err_console,
@@ -36,6 +37,16 @@ app = typer.Typer(
     # layout keeps every name whole and wraps the help text instead.
     rich_markup_mode=None,
 )
+
+
+# Options that run, eval and excite share, each written once.
+ControllerName = Annotated[
+    str, typer.Option("--controller", "-c", help="Controller name (see `ctrlbox controllers`).")
+]
+ParamsOption = Annotated[str, typer.Option(help=PARAMS_HELP)]
+RecordOption = Annotated[
+    Path | None, typer.Option(help="Save a Rerun recording (.rrd) of the run.")
+]
 
 
 def _print_version(value: bool) -> None:
@@ -67,9 +78,7 @@ def _top(
 )
 def run(
     ctx: typer.Context,
-    controller: Annotated[
-        str, typer.Option("--controller", "-c", help="Controller name (see `ctrlbox controllers`).")
-    ],
+    controller: ControllerName,
     task: Annotated[
         TaskName,
         typer.Option(help="Task: Furuta swingup or stabilize, or gym pendulum, inverted-pendulum."),
@@ -111,10 +120,7 @@ def run(
     batch_size: Annotated[
         int, typer.Option(min=1, help="Episodes simulated in parallel (sim only).")
     ] = 1,
-    params: Annotated[
-        str,
-        typer.Option(help=PARAMS_HELP),
-    ] = "paper",
+    params: ParamsOption = "paper",
     integrator: Annotated[str, typer.Option(help="Plant integrator: rk4 or euler.")] = "rk4",
     backend: Annotated[
         str, typer.Option(help="Plant evaluation: auto (compiled C if a compiler is found), c, vm.")
@@ -141,13 +147,9 @@ def run(
             "(--KEY VALUE), e.g. stale_periods=25 (a wrong key lists them all).",
         ),
     ] = None,
-    record: Annotated[
-        Path | None, typer.Option(help="Save a Rerun recording (.rrd) of the run.")
-    ] = None,
+    record: RecordOption = None,
     spawn: Annotated[bool, typer.Option(help="Stream the run to a live Rerun viewer.")] = False,
-    json_out: Annotated[
-        bool, typer.Option("--json", help="Print the summary as JSON on the last line of stdout.")
-    ] = False,
+    json_out: JsonSummary = False,
 ) -> None:
     """Run a controller on a target and print a summary of the episodes.
 
@@ -357,9 +359,7 @@ def _warn_stabilizer_start(task: str, starter: str) -> None:
 
 @app.command("eval")
 def evaluate(
-    controller: Annotated[
-        str, typer.Option("--controller", "-c", help="Controller name (see `ctrlbox controllers`).")
-    ],
+    controller: ControllerName,
     checkpoint: Annotated[
         Path | None, typer.Option(help="Checkpoint folder of a learned controller.")
     ] = None,
@@ -376,11 +376,9 @@ def evaluate(
         typer.Option("--option", "-o", help="Controller option KEY=VALUE (repeatable)."),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the start states.")] = 0,
-    params: Annotated[str, typer.Option(help=PARAMS_HELP)] = "paper",
-    record: Annotated[Path | None, typer.Option(help="Save a Rerun recording (.rrd).")] = None,
-    json_out: Annotated[
-        bool, typer.Option("--json", help="Print the summary as JSON on the last line of stdout.")
-    ] = False,
+    params: ParamsOption = "paper",
+    record: RecordOption = None,
+    json_out: JsonSummary = False,
 ) -> None:
     """Evaluate a controller in simulation, all episodes batched (one forward pass per step).
 
@@ -428,11 +426,9 @@ def excite(
         list[str] | None,
         typer.Option("--option", "-o", help="Signal option KEY=VALUE (repeatable)."),
     ] = None,
-    params: Annotated[str, typer.Option(help=PARAMS_HELP)] = "paper",
-    record: Annotated[Path | None, typer.Option(help="Save a Rerun recording (.rrd).")] = None,
-    json_out: Annotated[
-        bool, typer.Option("--json", help="Print the summary as JSON on the last line of stdout.")
-    ] = False,
+    params: ParamsOption = "paper",
+    record: RecordOption = None,
+    json_out: JsonSummary = False,
 ) -> None:
     """Excite the plant with a known voltage signal, for identifying its parameters: the
     `excite` controller through the normal loop (arm limit, zero volts on every exit, the

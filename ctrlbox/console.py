@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
 from enum import StrEnum
-from typing import NoReturn
+from typing import Annotated, NoReturn
 
 import typer
 from rich.console import Console
@@ -37,6 +37,11 @@ err_console = make_console(stderr=True)
 
 # Every registered task, so that each command's --task accepts (and its --help lists) them all.
 TaskName = StrEnum("TaskName", {name: name for name in TASKS})
+
+# The --json flag of every command that ends with a summary (run, eval, excite, collect).
+JsonSummary = Annotated[
+    bool, typer.Option("--json", help="Print the summary as JSON on the last line of stdout.")
+]
 
 
 def fail(message: str, code: int = 2) -> NoReturn:

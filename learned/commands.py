@@ -19,7 +19,7 @@ from typing import Annotated, Any, NoReturn
 
 import typer
 
-from ctrlbox.console import TaskName, check_number, fail, make_console
+from ctrlbox.console import JsonSummary, TaskName, check_number, fail, make_console
 from ctrlbox.model.params import PARAMS_HELP
 
 
@@ -99,9 +99,7 @@ def collect(
     batch_size: Annotated[int, typer.Option(min=1, help="Episodes simulated in parallel.")] = 50,
     params: Annotated[str, typer.Option(help=PARAMS_HELP + " Furuta tasks only.")] = "paper",
     overwrite: Annotated[bool, typer.Option(help="Replace a dataset with the same id.")] = False,
-    json_out: Annotated[
-        bool, typer.Option("--json", help="Print the summary as JSON on the last line of stdout.")
-    ] = False,
+    json_out: JsonSummary = False,
 ) -> None:
     """Collect an offline dataset (Minari format) from a classical expert or PPO.
 
