@@ -19,10 +19,13 @@ import math
 import os
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ctrlbox.analysis.records import PROBE_FORMAT, RESULT_FORMAT, RIG_FORMAT, STATS_FORMAT
 from ctrlbox.learned.safe_read import UnusableFileError, read_file
+
+if TYPE_CHECKING:
+    from ctrlbox.analysis.experiment import Budget, Cell
 
 MAX_BYTES = 64 << 20  # a result file is ~50 kB, a dataset's statistics up to ~200 kB
 FORMAT_VERSION = 1
@@ -407,11 +410,11 @@ def load_latency(path: str | os.PathLike) -> dict[str, Any] | None:
     return None if data is None else checked(path, LATENCY, data)
 
 
-def run_folder(budget: Any, precision: str = "fp32") -> str:
+def run_folder(budget: Budget, precision: str = "fp32") -> str:
     """``BUDGET``, or ``BUDGET-PRECISION`` for a precision other than fp32: a cell trained in
     bf16 is another measurement than the same cell in fp32, and gets its own file."""
     return budget.name if precision == "fp32" else f"{budget.name}-{precision}"
 
 
-def result_path(results: Path, budget: Any, cell: Any, precision: str = "fp32") -> Path:
+def result_path(results: Path, budget: Budget, cell: Cell, precision: str = "fp32") -> Path:
     return results / run_folder(budget, precision) / f"{cell.id}.json"

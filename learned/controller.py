@@ -208,7 +208,6 @@ class LearnedController(StreamingStep, ControllerBase):
         except (CheckpointError, ValueError, KeyError) as exc:
             raise ControllerError(str(exc)) from exc
         self.task = task
-        self._width = task.state_dim
         if opts.threads > 0:
             torch.set_num_threads(opts.threads)
         self.model = model.eval()
@@ -444,7 +443,7 @@ class LearnedController(StreamingStep, ControllerBase):
             self._tensor_windows = [tuple(b[:, i + 1 : i + 1 + K] for b in whole) for i in range(K)]
 
     def __call__(self, x: np.ndarray, reward: np.ndarray | None = None) -> np.ndarray:
-        if not (type(x) is np.ndarray and x.ndim == 2 and x.shape[1] == self._width):
+        if not (type(x) is np.ndarray and x.ndim == 2 and x.shape[1] == self.task.state_dim):
             # The loop's states are (B, S) float arrays already; other input goes through the
             # task's check, which converts it or says what shape it wants.
             try:

@@ -21,7 +21,7 @@ import numpy as np
 
 import ctrlbox.values as values
 from ctrlbox.console import progress_bar
-from ctrlbox.learned.collect import rollout
+from ctrlbox.learned.collect import control_context, rollout
 from ctrlbox.results import EpisodeResult
 from ctrlbox.tasks import Task, get_task
 
@@ -69,11 +69,7 @@ def collect_ppo_expert(
     """Deterministic rollouts of a trained PPO ``policy`` on ``task``, batched, on the plant of
     ``params`` (a Furuta task's FurutaParams; default the paper's rig)."""
     controller = PolicyController(policy, task=task)
-    model = None
-    if params is not None:
-        from ctrlbox.model import FurutaModel
-
-        model = FurutaModel(params, backend="auto")
+    model = control_context(task, params).model
     return rollout(controller, task, episodes, seed, batch_size, show_progress, model=model)
 
 

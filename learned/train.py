@@ -388,11 +388,11 @@ def evaluate_checkpoint(
     A gym task (``pendulum``, ``inverted-pendulum``) runs on its gymnasium environments through
     the vector API (the ``gymnasium`` target); ``handover`` is for Furuta tasks.
     """
-    from ctrlbox.controllers.base import ControlContext
     from ctrlbox.controllers.handover import HandoverSupervisor
     from ctrlbox.learned.checkpoint import checkpoint_info
+    from ctrlbox.learned.collect import control_context
     from ctrlbox.loop import simulate
-    from ctrlbox.model import FurutaModel, FurutaParams
+    from ctrlbox.model import FurutaParams
     from ctrlbox.registry import make_controller
     from ctrlbox.tasks import get_task
 
@@ -402,8 +402,7 @@ def evaluate_checkpoint(
         raise ValueError(f"a handover works on the Furuta tasks, not on {spec.name!r}")
     if isinstance(params, dict):
         params = FurutaParams(**params)
-    plant = None if spec.is_gym else FurutaModel(params, backend="auto")
-    ctx = ControlContext(model=plant, dt=spec.dt, task=spec.name)
+    ctx = control_context(spec, params)
     controller = make_controller(  # threads=0: the trainer's thread setting stays
         kind,
         ctx,
@@ -414,5 +413,5 @@ def evaluate_checkpoint(
     )
     if handover is not None:
         controller = HandoverSupervisor(controller, make_controller(handover, ctx))
-    result = simulate(controller, spec, episodes, seed, batch_size or episodes, model=plant)
+    result = simulate(controller, spec, episodes, seed, batch_size or episodes, model=ctx.model)
     return result.returns

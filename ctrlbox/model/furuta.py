@@ -238,8 +238,8 @@ class FurutaModel:
         A rig's Coulomb friction (``Cr``, ``Cp``) is left out unless ``dry_friction``: dry
         friction has no derivative at rest, and its smooth law's slope there, ``C / coulomb_speed``,
         is the width's artefact, a damping thousands of times the rig's viscous one. An LQR
-        designed on it fails (measured: ``Cr = 2 mN·m`` gave gains 40× the frictionless ones, and
-        every stabilize episode fell within a second; designed without it, 5.94 on that rig).
+        designed on it fails (measured: ``Cr = 2 mN·m`` gave gains up to 38× the frictionless ones,
+        and every stabilize episode fell within a second; designed without it, 5.94 on that rig).
         The friction is then a disturbance the feedback rejects, as in a classical design.
         """
         x_eq, u_eq, batched = self._check(x_eq, u_eq)
