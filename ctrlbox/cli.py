@@ -44,6 +44,14 @@ ControllerName = Annotated[
     str, typer.Option("--controller", "-c", help="Controller name (see `ctrlbox controllers`).")
 ]
 ParamsOption = Annotated[str, typer.Option(help=PARAMS_HELP)]
+PlantOption = Annotated[
+    str | None,
+    typer.Option(
+        "--plant",
+        help="Parameters of the simulated plant when they differ from the design's (--params): "
+        "a model-mismatch study (sim only). Default: --params.",
+    ),
+]
 RecordOption = Annotated[
     Path | None, typer.Option(help="Save a Rerun recording (.rrd) of the run.")
 ]
@@ -121,6 +129,7 @@ def run(
         int, typer.Option(min=1, help="Episodes simulated in parallel (sim only).")
     ] = 1,
     params: ParamsOption = "paper",
+    plant_params: PlantOption = None,
     integrator: Annotated[str, typer.Option(help="Plant integrator: rk4 or euler.")] = "rk4",
     backend: Annotated[
         str, typer.Option(help="Plant evaluation: auto (compiled C if a compiler is found), c, vm.")
@@ -185,6 +194,7 @@ def run(
             "--record/--spawn": record is not None or spawn,
             "--params/--integrator/--backend": (params, integrator, backend)
             != ("paper", "rk4", "auto"),
+            "--plant": plant_params is not None,
         }
         given = [flag for flag, used in furuta_only.items() if used]
         if given:
@@ -196,6 +206,8 @@ def run(
     target = target or ("gymnasium" if task_spec.is_gym else "sim")
     if record is not None and record.suffix != ".rrd":
         fail(f"--record needs a .rrd path, got {record}")
+    if plant_params is not None and target != "sim":
+        fail(f"--plant sets the simulated plant: it runs on --target sim, not {target!r}")
     if handover is None and handover_angle != 20.0:
         fail("--handover-angle needs --handover (e.g. --handover lqr)")
     try:
@@ -219,11 +231,14 @@ def run(
             fail(f"--target {target} runs one episode at a time (set its length with --duration)")
         horizon = round(duration / task_spec.dt) if duration is not None else None
         check_size(episodes, min(batch_size, episodes), horizon or task_spec.horizon, task_spec.dt)
-        plant = None
+        design = plant = None
         if not task_spec.is_gym:
             preset = FurutaParams.preset(params)
-            plant = FurutaModel(preset, integrator=integrator, backend=backend)
-        ctx = ControlContext(model=plant, dt=task_spec.dt, task=task_spec.name)
+            design = plant = FurutaModel(preset, integrator=integrator, backend=backend)
+            if plant_params is not None:  # a mismatch: designed on --params, run on --plant
+                simulated = FurutaParams.preset(plant_params)
+                plant = FurutaModel(simulated, integrator=integrator, backend=backend)
+        ctx = ControlContext(model=design, dt=task_spec.dt, task=task_spec.name)
         options: dict = parse_kv(option, "--option")
         if checkpoint is not None:
             options["checkpoint"] = str(checkpoint)
@@ -377,6 +392,7 @@ def evaluate(
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the start states.")] = 0,
     params: ParamsOption = "paper",
+    plant_params: PlantOption = None,
     record: RecordOption = None,
     json_out: JsonSummary = False,
 ) -> None:
@@ -397,6 +413,7 @@ def evaluate(
         batch_size=episodes,
         seed=seed,
         params=params,
+        plant_params=plant_params,
         record=record,
         json_out=json_out,
     )

@@ -40,6 +40,7 @@ def sleep_until(deadline_ns: float, clock: Callable[[], int] = time.perf_counter
 # this a run is refused before it starts, instead of failing in numpy after minutes or a swap
 # storm. 2 GiB is ~18 million steps: 12000 episodes of the 6 s tasks, or 20 hours in one episode.
 MAX_RUN_BYTES = 2 << 30
+# (A sensor model's measured angles, 16 bytes a step more, are left out of the budget.)
 BYTES_PER_STEP = 8 * (4 + 4 + 1 + 1 + 1 + 1 + 1 + 1)  # states, estimates, 6 per-step series
 
 
@@ -302,6 +303,12 @@ def _run_batch(
     except TargetError as exc:  # e.g. a rig that would not come to rest: nothing ran
         target.stop()
         return [], 0, f"target stopped: {exc}"
+    # What the encoders read, where the target says (sim with a sensor model): looked up once
+    # here, so a target without it (hw) costs nothing per step.
+    measure = getattr(target, "measured", None)
+    measured = None
+    if callable(measure) and isinstance(measure(), np.ndarray):
+        measured = np.full((n, horizon, 2), np.nan)
     last_reward: np.ndarray | None = None
     clock = time.perf_counter_ns
     period_ns = round(dt * 1e9)
@@ -334,6 +341,8 @@ def _run_batch(
                 misses += 1
             r = reward(x_true, u, dt)
             estimates[:, t] = x_hat
+            if measured is not None:  # the latest read's, out of the step's timed compute
+                measured[:, t] = measure()
             actions[:, t] = u
             applied[:, t] = u_applied
             rewards[:, t] = np.where(active, r, 0.0)
@@ -380,6 +389,7 @@ def _run_batch(
                 latency_us=latency[:T].copy(),
                 period_us=period[:T].copy(),
                 dt=dt,
+                measured=measured[i, :T].copy() if measured is not None else np.zeros((0, 2)),
             )
         )
     return episodes, misses, stop

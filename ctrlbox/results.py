@@ -28,6 +28,8 @@ class EpisodeResult:
     period_us : (T,) wall time from the start of the previous step to this one, µs (the first
         entry is 0); in real time its spread around ``dt`` is the loop's jitter.
     dt : control period, s.
+    measured : (T, 2) the angles the encoders read at each step (sim with a sensor model), rad;
+        empty when the target has none.
     """
 
     states: np.ndarray
@@ -42,6 +44,7 @@ class EpisodeResult:
     latency_us: np.ndarray = field(default_factory=lambda: np.zeros(0))
     period_us: np.ndarray = field(default_factory=lambda: np.zeros(0))
     dt: float = 1.0 / 250.0
+    measured: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
     @property
     def steps(self) -> int:

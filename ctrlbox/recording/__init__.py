@@ -6,6 +6,8 @@ the command, voltage and reward of that step; the final state ``states[T]`` is n
 
 - ``/state/{theta,alpha,theta_dot,alpha_dot}``: Scalars, plant state before each step, rad, rad/s
 - ``/estimate/{theta,alpha,theta_dot,alpha_dot}``: Scalars, the state estimate the controller saw
+- ``/measured/{theta,alpha}``: Scalars, the angles the encoders read, rad (sim with a sensor
+  model: quantized, noisy, before the latency delay; absent when the episode has none)
 - ``/input/command``: Scalars, controller command, V (before the arm limit and the clamp)
 - ``/input/voltage``: Scalars, voltage that reached the motor, V
 - ``/reward``: Scalars, reward of each step

@@ -21,6 +21,7 @@ if TYPE_CHECKING:
     from ctrlbox.results import EpisodeResult, RunResult
 
 STATE_NAMES = ("theta", "alpha", "theta_dot", "alpha_dot")
+MEASURED_NAMES = STATE_NAMES[:2]  # the encoder angles a sensor model reads (/measured/...)
 _SERIES_LABELS = ("θ [rad]", "α [rad]", "dθ/dt [rad/s]", "dα/dt [rad/s]")
 LOOPBACK = "127.0.0.1"
 VIEWER_PORT = 9876
@@ -153,6 +154,9 @@ class Recorder:
             for name, label in zip(STATE_NAMES, _SERIES_LABELS, strict=True):
                 label = label.replace(" [", f"{suffix} [")
                 rec.log(f"/{group}/{name}", rr.SeriesLines(names=label), static=True)
+        for name, label in zip(MEASURED_NAMES, _SERIES_LABELS[:2], strict=True):
+            label = label.replace(" [", " measured [")
+            rec.log(f"/measured/{name}", rr.SeriesLines(names=label), static=True)
         for path, label in (
             ("/input/command", "command [V]"),
             ("/input/voltage", "applied [V]"),
@@ -215,6 +219,12 @@ class Recorder:
                 f"episode {index}: states {states.shape} and estimates {estimates.shape} must be "
                 f"({T + 1}, 4) and ({T}, 4) for {T} actions"
             )
+        measured = np.asarray(episode.measured, dtype=float)
+        if measured.shape not in ((T, 2), (0, 2)) and measured.size:
+            raise ValueError(
+                f"episode {index}: measured {measured.shape} must be ({T}, 2) or empty for "
+                f"{T} actions"
+            )
         for name in ("applied", "rewards", "modes", "latency_us"):
             n = len(getattr(episode, name))
             if n != T and not (name == "latency_us" and n == 0):
@@ -235,6 +245,9 @@ class Recorder:
         for k, name in enumerate(STATE_NAMES):
             scalars(f"/state/{name}", x[:, k])
             scalars(f"/estimate/{name}", estimates[:, k])
+        if len(measured) == T:  # what the encoders read (sim with a sensor model)
+            for k, name in enumerate(MEASURED_NAMES):
+                scalars(f"/measured/{name}", measured[:, k])
         scalars("/input/command", episode.actions)
         scalars("/input/voltage", episode.applied)
         scalars("/reward", episode.rewards)

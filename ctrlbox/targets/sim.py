@@ -120,6 +120,16 @@ class SimTarget:
         self._fresh = False
         return self._estimate
 
+    def measured(self) -> np.ndarray | None:
+        """(B, 2) angles, rad, the encoders read of the plant's state at the latest
+        :meth:`read` (at :meth:`reset`, the first measurement): quantized and noisy, but taken
+        before the latency delay, i.e. of the current state; None without a sensor model (or
+        before the first reset)."""
+        delay = getattr(self, "_delay", None)
+        if self.sensor is None or delay is None:
+            return None
+        return delay[-1].copy()
+
     def state(self) -> np.ndarray:
         return self.x
 
