@@ -25,6 +25,7 @@ from ctrlbox.console import (
     progress_bar,
 )
 from ctrlbox.doctor import doctor, version_line
+from ctrlbox.identify.command import identify
 from ctrlbox.model.params import PARAMS_HELP
 
 app = typer.Typer(
@@ -612,6 +613,7 @@ def _plot(path: Path, out: Path) -> None:
 app.command()(controllers)
 app.command()(replay)
 app.command()(doctor)
+app.command()(identify)
 
 
 COMMAND_GROUP = "ctrlbox.commands"

@@ -35,7 +35,9 @@ _BUILTIN = {
 @cache
 def registered(group: str) -> dict[str, EntryPoint]:
     """Every entry of ``group`` by name: the core's built-in ones, then the installed ones."""
-    found = {name: EntryPoint(name, value, group) for name, value in _BUILTIN[group].items()}
+    found = {
+        name: EntryPoint(name, value, group) for name, value in _BUILTIN.get(group, {}).items()
+    }
     for ep in entry_points(group=group):
         found[ep.name] = ep
     return dict(sorted(found.items()))

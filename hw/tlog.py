@@ -336,6 +336,37 @@ def tlog_to_episode(
     )
 
 
+def identification_segments(path: str | Path) -> list[Any]:
+    """The log as identification data for ``ctrlbox identify`` (entry point ``.tlog`` in the
+    group ``ctrlbox.logs``): one :class:`~ctrlbox.identify.logs.Segment` of the encoder angles
+    (NaN where a sample was lost) and the voltage the device reports in each sample, which it
+    applies until the next one (its zero-order hold; held across lost samples).
+
+    Raises ValueError for a log :func:`read_tlog` refuses (strictly: a damaged record, a message
+    of another dialect), one without states, or one of several device sessions.
+    """
+    from ctrlbox.identify.logs import Segment
+
+    path = Path(path)
+    data = read_tlog(path)
+    config = data.config or {}
+    counts = int(config.get("counts_per_rev") or DEFAULT_COUNTS_PER_REV)
+    dt = 1.0 / config["rate_hz"] if config.get("rate_hz") else DEFAULT_DT
+    seq = data.state_seq
+    if len(seq) == 0:
+        raise ValueError(f"{path}: the log holds no FURUTA_STATE (a .tlog of --target hw?)")
+    if np.any(np.diff(seq) <= 0):
+        raise ValueError(f"{path}: the log holds more than one device session")
+    rows = seq - seq[0]
+    n = int(rows[-1]) + 1
+    step = 2 * math.pi / counts
+    theta, alpha, volts = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
+    theta[rows] = data.theta_counts * step
+    alpha[rows] = data.alpha_counts * step
+    volts[rows] = data.state_voltage
+    return [Segment(theta, alpha, _hold(volts, 0.0), dt, path.name)]
+
+
 def _hold(values: np.ndarray, first: float) -> np.ndarray:
     """``values`` with each NaN replaced by the last value before it (``first`` at the start)."""
     held = values.copy()

@@ -8,25 +8,34 @@ CasADi function buffers, so the simulation hot path pays no per-call argument co
 from __future__ import annotations
 
 from functools import cached_property
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from ctrlbox.model.params import FurutaParams
+from ctrlbox.model.params import FurutaParams, lumped_coefficients
 
 INTEGRATORS = ("rk4", "euler")
 BACKENDS = ("vm", "c", "auto")
 
 
-def furuta_xdot(params: FurutaParams, x: ca.SX, u: ca.SX) -> ca.SX:
+def _present(value: float | ca.SX | ca.MX) -> bool:
+    """A term is in the expression when its coefficient is a symbol or a nonzero number."""
+    return isinstance(value, ca.SX | ca.MX) or bool(value)
+
+
+def furuta_xdot(params: FurutaParams | Any, x: ca.SX, u: ca.SX) -> ca.SX:
     """Symbolic state derivative of the Furuta pendulum.
+
+    ``params`` is a :class:`FurutaParams` or any object with its fields, some of them CasADi
+    symbols (``ctrlbox.identify`` fits them), in which case both Coulomb terms are kept.
 
     State ``x = (theta, alpha, theta_dot, alpha_dot)`` with ``alpha = 0`` hanging, input ``u`` the
     motor voltage in V. Inertias about the centre of mass, back-EMF included, no inductance;
     viscous damping, and Coulomb friction where the parameters have it (smooth: ``tanh``).
     """
     p = params
-    c0, c1, c2, c3, c4 = p.coefficients
+    c0, c1, c2, c3, c4 = lumped_coefficients(p)
     _, alpha, theta_dot, alpha_dot = x[0], x[1], x[2], x[3]
     sa, ca_ = ca.sin(alpha), ca.cos(alpha)
     a = c0 + c1 * sa**2
@@ -39,9 +48,9 @@ def furuta_xdot(params: FurutaParams, x: ca.SX, u: ca.SX) -> ca.SX:
     Y = -p.Dp * alpha_dot - (-0.5 * c1 * sin_2a * theta_dot**2 + c4 * sa)
     # Coulomb friction, smooth (FurutaParams.Cr, Cp): only where a rig has it, so that without
     # it the expression, and every number computed from it, is the one without the terms.
-    if p.Cr:
+    if _present(p.Cr):
         X = X - p.Cr * ca.tanh(theta_dot / p.coulomb_speed)
-    if p.Cp:
+    if _present(p.Cp):
         Y = Y - p.Cp * ca.tanh(alpha_dot / p.coulomb_speed)
     theta_ddot = (c * X - b * Y) / d
     alpha_ddot = (a * Y - b * X) / d

@@ -7,7 +7,7 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import ctrlbox.values as values
 
@@ -146,9 +146,15 @@ class FurutaParams(values.Checked):
     @property
     def coefficients(self) -> tuple[float, float, float, float, float]:
         """``(c0, c1, c2, c3, c4)`` of the equations of motion."""
-        c0 = self.Jr + self.Mp * self.Lr**2
-        c1 = self.Mp * self.Lp**2 / 4.0
-        c2 = self.Mp * self.Lp * self.Lr / 2.0
-        c3 = self.Jp + c1
-        c4 = self.Mp * self.Lp * self.g / 2.0
-        return c0, c1, c2, c3, c4
+        return lumped_coefficients(self)
+
+
+def lumped_coefficients(p: Any) -> tuple[Any, Any, Any, Any, Any]:
+    """``(c0, c1, c2, c3, c4)`` of the equations of motion from any object with the fields
+    ``Jr, Jp, Mp, Lr, Lp, g``: FurutaParams, or CasADi symbols of them (identification)."""
+    c0 = p.Jr + p.Mp * p.Lr**2
+    c1 = p.Mp * p.Lp**2 / 4.0
+    c2 = p.Mp * p.Lp * p.Lr / 2.0
+    c3 = p.Jp + c1
+    c4 = p.Mp * p.Lp * p.g / 2.0
+    return c0, c1, c2, c3, c4
