@@ -128,7 +128,7 @@ def identify(
         segments = read_logs(logs) if logs else []
         validation = read_logs(held_out) if held_out else []
         model = FurutaParams.preset(params) if params is not None else None
-        if segments and validation and validation[0].dt != segments[0].dt:
+        if segments and validation and not math.isclose(validation[0].dt, segments[0].dt):
             fail("the --validate logs have another sampling period than the fitted ones")
     except ValueError as exc:
         fail(str(exc))

@@ -69,6 +69,7 @@ SCALE_FLOOR = {"Dr": 1e-4, "Dp": 1e-5, "Cr": 1e-3, "Cp": 1e-4}
 NODE_STEPS = 20  # samples between shooting nodes (0.08 s at 250 Hz)
 SUBSTEPS = 4  # RK4 substeps per sample period: the project's simulation (FurutaModel), which
 # a rig's Coulomb friction needs (its smooth law is stiff near rest: 2 substeps diverge)
+TRACE = False
 Z95 = 1.959963984540054  # the normal distribution's two-sided 95 % quantile
 
 
@@ -342,85 +343,32 @@ def fit(
     lbw = np.concatenate([lower, np.full(n_off, -math.pi), np.full(4 * M, -np.inf)])
     ubw = np.concatenate([upper, np.full(n_off, math.pi), np.full(4 * M, np.inf)])
 
-    calls = {"n": 0}
-
-    class _Progress(ca.Callback):  # ipopt's iteration callback: a progress bar's ticks
-        def __init__(self) -> None:
-            ca.Callback.__init__(self)
-            self.construct("progress", {})
-
-        def get_n_in(self) -> int:
-            return ca.nlpsol_n_out()
-
-        def get_n_out(self) -> int:
-            return 1
-
-        def get_name_in(self, i: int) -> str:
-            return ca.nlpsol_out(i)
-
-        def get_name_out(self, i: int) -> str:
-            return "ret"
-
-        def get_sparsity_in(self, i: int) -> Any:
-            n = ca.nlpsol_out(i)
-            if n in ("f",):
-                return ca.Sparsity.scalar()
-            if n in ("x", "lam_x"):
-                return ca.Sparsity.dense(w.shape[0])
-            if n in ("g", "lam_g"):
-                return ca.Sparsity.dense(g.shape[0])
-            return ca.Sparsity(0, 0)
-
-        def eval(self, arg: list) -> list:
-            calls["n"] += 1
-            if on_iteration is not None:
-                on_iteration(calls["n"], float(arg[ca.nlpsol_out().index("f")]))
-            return [0]
-
-    options: dict[str, Any] = {
-        "print_time": False,
-        "ipopt": {
-            "print_level": 0,
-            "max_iter": int(max_iter),
-            "tol": 1e-9,
-            "sb": "yes",
-            "mu_strategy": "adaptive",
-        },
-    }
-    # A Gauss-Newton Hessian (JᵀJ, no second derivatives): the least-squares structure, which
-    # converges in a few iterations where ipopt's exact Hessian of the RK4 chain takes hundreds.
-    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", g.shape[0])
-    J_r = ca.jacobian(r, w)
-    gauss_newton = ca.Function(
-        "gauss_newton",
-        [w, ca.MX.sym("p", 0), lam_f, lam_g],
-        [ca.triu(lam_f * ca.mtimes(J_r.T, J_r))],
-        ["x", "p", "lam_f", "lam_g"],
-        ["triu_hess_gamma_x_x"],
-    )
-    options["hess_lag"] = gauss_newton
-    progress = _Progress() if on_iteration is not None else None
-    if progress is not None:
-        options["iteration_callback"] = progress
-    solver = ca.nlpsol("identify", "ipopt", {"x": w, "f": 0.5 * ca.sumsqr(r), "g": g}, options)
-    solution = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=0.0, ubg=0.0)
-    stats = solver.stats()
-    w_hat = np.asarray(solution["x"]).reshape(-1)
-
-    # -- uncertainty: the Gauss-Newton covariance of the constrained least-squares problem
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
-    jac = ca.Function("jacobians", [w], [r, ca.jacobian(r, w), ca.jacobian(g, w)])
-    r_hat, J, G = jac(w_hat)
-    r_hat = np.asarray(r_hat).reshape(-1)
+    residuals = ca.Function("residuals", [w], [r, g])
+    jacobians = ca.Function("jacobians", [w], [ca.jacobian(r, w), ca.jacobian(g, w)])
 
     def sparse(m: ca.DM) -> sp.csc_matrix:
         m = ca.DM(m)
         rows, cols = m.sparsity().get_triplet()
         return sp.csc_matrix((np.asarray(m.nonzeros()), (rows, cols)), shape=m.shape)
 
-    Js, Gs = sparse(J), sparse(G)
+    def values(point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r_v, g_v = residuals(point)
+        return np.asarray(r_v).reshape(-1), np.asarray(g_v).reshape(-1)
+
+    def slopes(point: np.ndarray) -> tuple[sp.csc_matrix, sp.csc_matrix]:
+        J_v, G_v = jacobians(point)
+        return sparse(J_v), sparse(G_v)
+
+    w_hat, iterations, success = _gauss_newton(
+        values, slopes, w0, lbw, ubw, P, max_iter=int(max_iter), on_iteration=on_iteration
+    )
+    r_hat, _ = values(w_hat)
+    Js, Gs = slopes(w_hat)
+
+    # -- uncertainty: the Gauss-Newton covariance of the constrained least-squares problem
     n_w, n_g = Js.shape[1], Gs.shape[0]
     kkt = sp.bmat([[Js.T @ Js, Gs.T], [Gs, None]], format="csc")
     n_theta = P + n_off
@@ -492,7 +440,97 @@ def fit(
         if off_cov is not None
         else None,
         at_bound=bound,
-        success=bool(stats.get("success", False)),
-        iterations=int(stats.get("iter_count", 0)),
+        success=success,
+        iterations=iterations,
         seconds=time.perf_counter() - started,
     )
+
+
+def _gauss_newton(
+    values: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    slopes: Callable[[np.ndarray], tuple[Any, Any]],
+    w0: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    n_params: int,
+    max_iter: int = 200,
+    on_iteration: Callable[[int, float], None] | None = None,
+) -> tuple[np.ndarray, int, bool]:
+    """min ½‖r(w)‖² s.t. g(w) = 0, lower ≤ w ≤ upper, by the constrained (generalized)
+    Gauss-Newton method of multiple shooting, with Levenberg-Marquardt damping.
+
+    Each step solves the linearized problem, ``[[JᵀJ + μ diag(JᵀJ), Gᵀ], [G, 0]] [Δ; λ] =
+    [−Jᵀr; −g]``, with SuperLU (scipy.sparse); it is taken when it lowers the merit
+    ``½‖r‖² + ρ‖g‖₁`` (ρ above the multipliers), else μ grows and the step is solved again.
+    A variable at a bound whose step points out of the box is held there. Converged when the
+    cost changes by less than 1e-9 of itself (or the parameters by less than 1e-9 of their
+    scales) on a full step and the constraints hold to 1e-8.
+
+    (ipopt with this Gauss-Newton Hessian converged on consistent data but cycled without end
+    on a misspecified model, a wrong ``--fix``: the Hessian leaves out the constraints'
+    curvature, which its line search needs; this method does not.)
+    """
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    w = np.clip(w0, lower, upper)
+    r, g = values(w)
+    J, G = slopes(w)
+    cost = 0.5 * float(r @ r)
+    mu = 1e-8
+    n, m = len(w), len(g)
+    for iteration in range(1, max_iter + 1):
+        H = (J.T @ J).tocsc()
+        grad = J.T @ r
+        diag = np.maximum(H.diagonal(), 1e-12 * max(float(H.diagonal().max()), 1.0))
+        held = ((w <= lower) & (grad > 0)) | ((w >= upper) & (grad < 0))
+        step = None
+        for _ in range(4):  # a variable at a bound whose step points outward is held, re-solved
+            damp = mu * diag + np.where(held, 1e12 * diag, 0.0)
+            kkt = sp.bmat([[H + sp.diags(damp), G.T], [G, None]], format="csc")
+            try:
+                step = spla.splu(kkt).solve(np.concatenate([-grad, -g]))
+            except RuntimeError:  # singular
+                step = None
+                break
+            out = ~held & (((w <= lower) & (step[:n] < 0)) | ((w >= upper) & (step[:n] > 0)))
+            if not out.any():
+                break
+            held |= out
+        if step is None:  # damp harder and try again
+            mu = mu * 100.0
+            continue
+        dw, lam = step[:n], step[n:]
+        dw[held] = 0.0
+        # The penalty follows this step's multipliers (a running maximum kept the large ones
+        # of the first, far-off iterates and rejected full steps near the optimum: Maratos).
+        rho = 2.0 * float(np.max(np.abs(lam), initial=0.0))
+        merit = cost + rho * float(np.abs(g).sum())
+        # Backtracking on the exact-penalty merit: the step is a descent direction for it.
+        alpha, accepted = 1.0, False
+        while alpha > 1e-6:
+            trial = np.clip(w + alpha * dw, lower, upper)
+            r_t, g_t = values(trial)
+            cost_t = 0.5 * float(r_t @ r_t)
+            merit_t = cost_t + rho * float(np.abs(g_t).sum())
+            if np.isfinite(merit_t) and merit_t <= merit:
+                accepted = True
+                break
+            alpha *= 0.5
+        if not accepted:  # nothing lowers the merit along the step: as good as it gets
+            return w, iteration, bool(np.abs(g).max(initial=0.0) < 1e-6)
+        mu = max(mu / 10.0, 1e-12) if alpha == 1.0 else min(mu * 2.0, 1e6)
+        settled = abs(cost - cost_t) <= 1e-9 * max(cost, 1e-30)
+        still = float(np.max(np.abs(alpha * dw[:n_params]), initial=0.0)) < 1e-9
+        converged = alpha == 1.0 and (settled or still)
+        w, r, g, cost = trial, r_t, g_t, cost_t
+        J, G = slopes(w)
+        if on_iteration is not None:
+            on_iteration(iteration, cost)
+        if TRACE:
+            print(
+                f"GN {iteration}: cost {cost:.10g} alpha {alpha:g} mu {mu:.1e} |g| {np.abs(g).max():.1e}"
+            )
+        if converged and np.abs(g).max(initial=0.0) < 1e-8:
+            return w, iteration, True
+    return w, max_iter, False

@@ -123,7 +123,7 @@ def read_logs(paths: Sequence[str | Path]) -> list[Segment]:
             segments.append(segment)
     if not segments:
         raise ValueError("no log given: ctrlbox identify LOG... (e.g. excite.rrd)")
-    periods = {round(s.dt, 9) for s in segments}
+    periods = {round(s.dt, 6) for s in segments}  # µs: a recording's times are ns
     if len(periods) > 1:
         raise ValueError(
             f"the logs have different sampling periods ({', '.join(f'{p:g}' for p in periods)} s): "

@@ -1,0 +1,161 @@
+"""System identification, end to end, on three emulated rigs (issue 19's acceptance).
+
+``make acceptance-identify`` (about ten minutes on two cores). For each rig, whose true
+parameters differ from the ``paper`` preset: ``ctrlbox excite`` in simulation (encoders with
+``--sensor-model --sensor-noise 0.5``) and through ``ctrlbox emulate --params`` on ``--target
+hw`` (its ``.tlog``); ``ctrlbox identify`` on each log, with a held-out multisine log scored by
+``--validate``; then an LQR designed on the identified preset and one designed on ``paper``,
+each on the true rig for 30 episodes (``run --params ... --plant truth.toml``). Prints the
+tables and writes them, with every number, to ``OUT/identify-acceptance.json`` (OUT defaults to
+``runs/identify-acceptance``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from ctrlbox.identify.fit import ESTIMATED
+from ctrlbox.model import FurutaParams
+
+BIN = Path(sys.executable).parent
+OUT = Path(os.environ.get("OUT", "runs/identify-acceptance"))
+RIGS = {
+    # a heavier and longer pendulum (its mass weighed: --fix Mp)
+    "heavy-pendulum": ({"Mp": 0.060, "Lp": 0.200}, ["--fix", "Mp=0.060"]),
+    # more viscous and Coulomb friction on both joints
+    "friction": ({"Dr": 0.0015, "Dp": 5e-5, "Cr": 0.003, "Cp": 0.0002}, []),
+    # a weaker motor (same winding resistance), a little more arm damping
+    "weak-motor": ({"km": 0.028, "Dr": 0.0005}, []),
+}
+
+
+def ctrlbox(*args: str, cwd: Path) -> dict:
+    """Run a ctrlbox command with --json; its JSON line."""
+    done = subprocess.run(
+        [str(BIN / "ctrlbox"), *args, "--json"], cwd=cwd, capture_output=True, text=True
+    )
+    if done.returncode:
+        raise SystemExit(f"ctrlbox {' '.join(args)} failed:\n{done.stderr[-2000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def hw_excite(folder: Path, truth: str) -> Path:
+    """Excite the emulated rig (``emulate --params truth``) through --target hw; its .tlog."""
+    link = folder / "rig"
+    (folder / "hw.tlog").unlink(missing_ok=True)  # one log per run: the hw target keeps old ones
+    emulator = subprocess.Popen(
+        [str(BIN / "ctrlbox"), "emulate", "--link", str(link), "--params", truth],
+        cwd=folder,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        ready, _, _ = select.select([emulator.stdout], [], [], 30)
+        if not ready or not emulator.stdout.readline().startswith("listening on"):
+            raise SystemExit("the emulator did not start")
+        ctrlbox(
+            "excite", "--signal", "prbs", "--amplitude", "1.5", "--duration", "20",
+            "--target", "hw", "--port", str(link), "--tlog", "hw.tlog", cwd=folder,
+        )  # fmt: skip
+    finally:
+        emulator.terminate()
+        emulator.wait(timeout=10)
+    return folder / "hw.tlog"
+
+
+def main() -> None:
+    OUT.mkdir(parents=True, exist_ok=True)
+    results: dict = {}
+    for name, (changes, fix) in RIGS.items():
+        folder = OUT / name
+        folder.mkdir(exist_ok=True)
+        truth = FurutaParams().replace(**changes)
+        # Jp follows a changed pendulum (a thin rod), as FurutaParams derives it.
+        if "Mp" in changes or "Lp" in changes:
+            truth = truth.replace(Jp=truth.Mp * truth.Lp**2 / 12.0)
+        (folder / "truth.toml").write_text(truth.to_toml())
+        noisy = ["--params", "truth.toml", "--sensor-model", "--sensor-noise", "0.5"]
+        started = time.perf_counter()
+        ctrlbox("excite", "--signal", "prbs", "--amplitude", "1.5", "--duration", "20",
+                *noisy, "--record", "sim.rrd", cwd=folder)  # fmt: skip
+        ctrlbox("excite", "--signal", "multisine", "--amplitude", "1.5", "--duration", "10",
+                *noisy, "--record", "held-out.rrd", cwd=folder)  # fmt: skip
+        tlog = hw_excite(folder, "truth.toml")
+        rig: dict = {"truth": {n: getattr(truth, n) for n in ESTIMATED}, "fits": {}}
+        for log, out in (("sim.rrd", "sim-id.toml"), (tlog.name, "hw-id.toml")):
+            fit = ctrlbox("identify", log, "--out", out, *fix, "--validate", "held-out.rrd",
+                          cwd=folder)  # fmt: skip
+            rows = {}
+            for p, est in fit["estimates"].items():
+                true = rig["truth"][p]
+                lo, hi = est["interval_95"]
+                rows[p] = {
+                    "estimate": est["value"],
+                    "truth": true,
+                    "rel_error": (est["value"] - true) / true if true else None,
+                    "covered": lo <= true <= hi,
+                    "z": (est["value"] - true) / est["std"] if est["std"] else None,
+                }
+            held = fit["validation"][0]
+            closed = {}
+            for design in (out, "paper"):
+                run = ctrlbox("run", "-c", "lqr", "--task", "stabilize", "--episodes", "30",
+                              "--batch-size", "30", "--params", design, "--plant", "truth.toml",
+                              cwd=folder)  # fmt: skip
+                closed[design] = {
+                    "return_mean": run["return_mean"],
+                    "return_std": run["return_std"],
+                    "terminated": sum(run["terminated"]),
+                }
+            rig["fits"][log] = {
+                "parameters": rows,
+                "sigma_mrad": fit["sigma_rad"] * 1e3,
+                "fisher_condition": fit["fisher_condition"],
+                "held_out_fit_percent": held["fit_percent"],
+                "held_out_horizon_mrad": {
+                    k: [v * 1e3 for v in vals] for k, vals in held["horizon_rad"].items()
+                },
+                "closed_loop": closed,
+            }
+        rig["seconds"] = time.perf_counter() - started
+        results[name] = rig
+        print(report(name, rig), flush=True)
+    (OUT / "identify-acceptance.json").write_text(json.dumps(results, indent=1) + "\n")
+
+
+def report(name: str, rig: dict) -> str:
+    lines = [f"\n## {name} ({rig['seconds']:.0f} s)"]
+    for log, f in rig["fits"].items():
+        lines.append(
+            f"\n{log}: σ {f['sigma_mrad']:.3g} mrad, Fisher condition {f['fisher_condition']:.3g}"
+        )
+        lines.append("| parameter | truth | estimate | rel. error | z | 95 % covers |")
+        lines.append("|---|---|---|---|---|---|")
+        for p, r in f["parameters"].items():
+            rel = f"{r['rel_error']:+.2%}" if r["rel_error"] is not None else "-"
+            z = f"{r['z']:+.2f}" if r["z"] is not None else "-"
+            lines.append(
+                f"| {p} | {r['truth']:.4g} | {r['estimate']:.4g} | {rel} | {z} | {r['covered']} |"
+            )
+        fp = f["held_out_fit_percent"]
+        lines.append(
+            f"held-out fit % (θ, α): identified {fp['identified'][0]:.1f}, "
+            f"{fp['identified'][1]:.1f}; nominal {fp['nominal'][0]:.1f}, {fp['nominal'][1]:.1f}"
+        )
+        for design, c in f["closed_loop"].items():
+            lines.append(
+                f"LQR designed on {design}: return {c['return_mean']:.3f} ± {c['return_std']:.3f},"
+                f" fell in {c['terminated']} of 30"
+            )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
