@@ -69,7 +69,6 @@ SCALE_FLOOR = {"Dr": 1e-4, "Dp": 1e-5, "Cr": 1e-3, "Cp": 1e-4}
 NODE_STEPS = 20  # samples between shooting nodes (0.08 s at 250 Hz)
 SUBSTEPS = 4  # RK4 substeps per sample period: the project's simulation (FurutaModel), which
 # a rig's Coulomb friction needs (its smooth law is stiff near rest: 2 substeps diverge)
-TRACE = False
 Z95 = 1.959963984540054  # the normal distribution's two-sided 95 % quantile
 
 
@@ -478,7 +477,7 @@ def _gauss_newton(
     J, G = slopes(w)
     cost = 0.5 * float(r @ r)
     mu = 1e-8
-    n, m = len(w), len(g)
+    n = len(w)
     for iteration in range(1, max_iter + 1):
         H = (J.T @ J).tocsc()
         grad = J.T @ r
@@ -527,10 +526,6 @@ def _gauss_newton(
         J, G = slopes(w)
         if on_iteration is not None:
             on_iteration(iteration, cost)
-        if TRACE:
-            print(
-                f"GN {iteration}: cost {cost:.10g} alpha {alpha:g} mu {mu:.1e} |g| {np.abs(g).max():.1e}"
-            )
         if converged and np.abs(g).max(initial=0.0) < 1e-8:
             return w, iteration, True
     return w, max_iter, False

@@ -74,7 +74,7 @@ def test_the_fit_recovers_the_rig_within_its_intervals(fitted):
 
 
 def test_the_preset_reads_back_as_the_estimates_with_their_intervals(fitted):
-    folder, truth, result, out = fitted
+    folder, _, result, out = fitted
     params = FurutaParams.preset(str(out))  # what --params rig.toml reads
     for name, e in result["estimates"].items():
         assert getattr(params, name) == pytest.approx(e["value"], rel=1e-12)
@@ -102,7 +102,7 @@ def test_the_identified_model_predicts_the_held_out_log_and_the_nominal_one_does
 
 
 def test_fixing_a_measured_length_holds_it_and_still_fits(fitted):
-    folder, truth, _, _ = fitted
+    folder = fitted[0]
     out = folder / "fixed.toml"
     p = ctrlbox(
         "identify", str(folder / "excite.rrd"), "--out", str(out), "--fix", "Lp=0.150",

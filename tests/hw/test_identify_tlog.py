@@ -40,7 +40,7 @@ def excited(tmp_path_factory):
                 str(rig.link_path),
                 "--tlog",
                 str(tlog),
-            ),  # fmt: skip
+            ),
             capture_output=True,
             text=True,
             timeout=120,
