@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.ctrlbox-installed
 PYTHON ?= python3
 
-.PHONY: setup demo test test-slow readme-examples soak browser-deps bench bench-save acceptance-learned grid grid-status report \
+.PHONY: setup demo test test-slow readme-examples soak browser-deps bench bench-save acceptance-learned acceptance-identify grid grid-status report \
 	pretrained \
 	lint format clean
 
@@ -81,6 +81,10 @@ report: $(STAMP)
 # The learned-policy acceptance runs: hours of CPU (a GPU is used when there is one).
 acceptance-learned: $(STAMP)
 	BIN=$(VENV)/bin scripts/learned_acceptance.sh
+
+# System identification on three emulated rigs (issue 19): ten minutes of two cores.
+acceptance-identify: $(STAMP)
+	$(VENV)/bin/python scripts/identify_acceptance.py
 
 # The reference firmware and its simulated bench (hw/firmware). Its Debian tools are installed
 # when missing and possible (as root, as CI runs); where they cannot be had, the MCU tests skip
