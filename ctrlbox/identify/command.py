@@ -76,16 +76,18 @@ def identify(
         str | None,
         typer.Option(help="The model --validate scores without fitting (e.g. rig.toml)."),
     ] = None,
-    max_iter: Annotated[int, typer.Option(min=1, max=10000, help="ipopt's iteration limit.")] = 200,
+    max_iter: Annotated[
+        int, typer.Option(min=1, max=10000, help="Iteration limit (ipopt's, then Gauss-Newton's).")
+    ] = 200,
     json_out: Annotated[
         bool, typer.Option("--json", help="Also print the numbers as one JSON line on stdout.")
     ] = False,
 ) -> None:
     """Fit the plant model's parameters to a rig's logs (grey-box, from the encoder angles).
 
-    Multiple shooting in CasADi, solved by ipopt; prints the estimates with 95 % intervals and
-    writes them as a preset every command's --params reads. Held-out logs (--validate) score the
-    identified model against the nominal one.
+    Multiple shooting in CasADi (ipopt, then Gauss-Newton); prints the estimates with 95 %
+    intervals and writes them as a preset every command's --params reads. Held-out logs
+    (--validate) score the identified model against the nominal one.
 
     Example: ctrlbox identify excite.rrd --out rig.toml --validate held-out.rrd
     """
@@ -138,7 +140,7 @@ def identify(
     sources = [p.name for p in logs]
     if segments:
         try:
-            with progress_bar("ipopt iterations", max_iter, fields={"cost": ".4g"}) as update:
+            with progress_bar("fit iterations", max_iter, fields={"cost": ".4g"}) as update:
                 result = run_fit(
                     segments,
                     nominal,
@@ -152,7 +154,7 @@ def identify(
             fail(str(exc))
         if not result.success:
             fail(
-                f"the fit did not converge in {result.iterations} ipopt iterations: nothing "
+                f"the fit did not converge in {result.iterations} iterations: nothing "
                 "written; give it more (--max-iter), a log with more excitation, or fix "
                 "fields you measured (--fix NAME=VALUE)",
                 code=1,

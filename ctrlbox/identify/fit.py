@@ -4,7 +4,11 @@ The model is the project's own (:func:`ctrlbox.model.furuta.furuta_xdot`), with 
 :class:`~ctrlbox.model.FurutaParams` as unknowns. Only the angles are measured, so the problem is
 an output-error one, solved by **multiple shooting**: every ``node_steps`` samples the state is an
 unknown too, the model integrates (RK4) from each node to the next, continuity is a constraint,
-and ipopt minimizes the squared angle errors of every sample. Unlike simulating the whole log
+and the squared angle errors of every sample are minimized: by ipopt with a Gauss-Newton Hessian
+(``JᵀJ``), for half the iteration budget at most, then by :func:`_gauss_newton` from where ipopt
+stopped (it confirms a converged fit in a step or two, and finishes one where ipopt cycled, as
+it does on a misspecified model: measured on a wrong ``--fix``; from the first guess alone it
+can stall on a bound). Unlike simulating the whole log
 from its start, this stays well posed on unstable (upright) data and on long logs.
 
 What the data can identify
@@ -361,9 +365,90 @@ def fit(
         J_v, G_v = jacobians(point)
         return sparse(J_v), sparse(G_v)
 
-    w_hat, iterations, success = _gauss_newton(
-        values, slopes, w0, lbw, ubw, P, max_iter=int(max_iter), on_iteration=on_iteration
+    calls = {"n": 0}
+
+    class _Progress(ca.Callback):  # ipopt's iteration callback: a progress bar's ticks
+        def __init__(self) -> None:
+            ca.Callback.__init__(self)
+            self.construct("progress", {})
+
+        def get_n_in(self) -> int:
+            return ca.nlpsol_n_out()
+
+        def get_n_out(self) -> int:
+            return 1
+
+        def get_name_in(self, i: int) -> str:
+            return ca.nlpsol_out(i)
+
+        def get_name_out(self, i: int) -> str:
+            return "ret"
+
+        def get_sparsity_in(self, i: int) -> Any:
+            n = ca.nlpsol_out(i)
+            if n in ("f",):
+                return ca.Sparsity.scalar()
+            if n in ("x", "lam_x"):
+                return ca.Sparsity.dense(w.shape[0])
+            if n in ("g", "lam_g"):
+                return ca.Sparsity.dense(g.shape[0])
+            return ca.Sparsity(0, 0)
+
+        def eval(self, arg: list) -> list:
+            calls["n"] += 1
+            if on_iteration is not None:
+                on_iteration(calls["n"], float(arg[ca.nlpsol_out().index("f")]))
+            return [0]
+
+    options: dict[str, Any] = {
+        "print_time": False,
+        "ipopt": {
+            "print_level": 0,
+            "max_iter": max(int(max_iter) // 2, 1),  # the rest is Gauss-Newton's
+            "acceptable_tol": 1e-4,
+            "acceptable_obj_change_tol": 1e-8,
+            "acceptable_iter": 5,
+            "tol": 1e-9,
+            "sb": "yes",
+            "mu_strategy": "adaptive",
+        },
+    }
+    # A Gauss-Newton Hessian (JᵀJ, no second derivatives): the least-squares structure, which
+    # converges in a few iterations where ipopt's exact Hessian of the RK4 chain takes hundreds.
+    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", g.shape[0])
+    J_r = ca.jacobian(r, w)
+    gauss_newton = ca.Function(
+        "gauss_newton",
+        [w, ca.MX.sym("p", 0), lam_f, lam_g],
+        [ca.triu(lam_f * ca.mtimes(J_r.T, J_r))],
+        ["x", "p", "lam_f", "lam_g"],
+        ["triu_hess_gamma_x_x"],
     )
+    options["hess_lag"] = gauss_newton
+    progress = _Progress() if on_iteration is not None else None
+    if progress is not None:
+        options["iteration_callback"] = progress
+    solver = ca.nlpsol("identify", "ipopt", {"x": w, "f": 0.5 * ca.sumsqr(r), "g": g}, options)
+    solution = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=0.0, ubg=0.0)
+    stats = solver.stats()
+    # ipopt's bounds are relaxed by ~1e-8: a friction at 0 may come back as -1e-11
+    w_ipopt = np.clip(np.asarray(solution["x"]).reshape(-1), lbw, ubw)
+    used = int(stats.get("iter_count", 0))
+    # Then Gauss-Newton from there: converged, it confirms in a step or two; where ipopt cycled
+    # (a misspecified model, a wrong --fix) it finishes the job.
+    w_hat, polish, success = _gauss_newton(
+        values,
+        slopes,
+        w_ipopt,
+        lbw,
+        ubw,
+        P,
+        max_iter=max(int(max_iter) - used, 10),
+        on_iteration=None
+        if on_iteration is None
+        else (lambda i, cost: on_iteration(used + i, cost)),
+    )
+    iterations = used + polish
     r_hat, _ = values(w_hat)
     Js, Gs = slopes(w_hat)
 
@@ -463,11 +548,12 @@ def _gauss_newton(
     ``½‖r‖² + ρ‖g‖₁`` (ρ above the multipliers), else μ grows and the step is solved again.
     A variable at a bound whose step points out of the box is held there. Converged when the
     cost changes by less than 1e-9 of itself (or the parameters by less than 1e-9 of their
-    scales) on a full step and the constraints hold to 1e-8.
+    scales on a full step) and the constraints hold to 1e-8.
 
-    (ipopt with this Gauss-Newton Hessian converged on consistent data but cycled without end
-    on a misspecified model, a wrong ``--fix``: the Hessian leaves out the constraints'
-    curvature, which its line search needs; this method does not.)
+    It runs from ipopt's point (:func:`fit`): ipopt with this Gauss-Newton Hessian converges on
+    consistent data but cycles without end on a misspecified model (a wrong ``--fix``), which
+    this method finishes; from a far first guess it can end on a bound (measured: the arm's
+    inertia at its floor), which ipopt's interior point avoids.
     """
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
@@ -516,12 +602,15 @@ def _gauss_newton(
                 accepted = True
                 break
             alpha *= 0.5
-        if not accepted:  # nothing lowers the merit along the step: as good as it gets
-            return w, iteration, bool(np.abs(g).max(initial=0.0) < 1e-6)
+        if not accepted:  # nothing lowers the merit along the step: converged if it predicted
+            # no decrease worth having either (rounding), else stuck
+            predicted = -float(grad @ dw)
+            feasible = np.abs(g).max(initial=0.0) < 1e-6
+            return w, iteration, bool(feasible and predicted <= 1e-9 * max(cost, 1e-30))
         mu = max(mu / 10.0, 1e-12) if alpha == 1.0 else min(mu * 2.0, 1e6)
         settled = abs(cost - cost_t) <= 1e-9 * max(cost, 1e-30)
         still = float(np.max(np.abs(alpha * dw[:n_params]), initial=0.0)) < 1e-9
-        converged = alpha == 1.0 and (settled or still)
+        converged = settled or (alpha == 1.0 and still)
         w, r, g, cost = trial, r_t, g_t, cost_t
         J, G = slopes(w)
         if on_iteration is not None:

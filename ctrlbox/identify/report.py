@@ -176,7 +176,7 @@ def report_text(
     if fit is not None:
         out += [
             f"Fitted to {', '.join(sources)}: {len(fit.segments)} segment(s), "
-            f"{sum(s.samples for s in fit.segments)} samples; ipopt "
+            f"{sum(s.samples for s in fit.segments)} samples; the fit "
             f"{'converged' if fit.success else 'did NOT converge'} in {fit.iterations} "
             f"iterations ({fit.seconds:.0f} s). Angle residuals σ = {fit.sigma * 1e3:.3g} mrad.",
             "",
