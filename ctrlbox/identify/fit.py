@@ -309,7 +309,7 @@ def fit(
     D = ca.MX.sym("D", n_off)
     X = ca.MX.sym("X", 4, M)
     pred, x_end = interval.map(M, "thread", 2)(X, lay.u, Z)
-    offset_row = ca.MX.zeros(1, M) if not offsets else D[lay.segment_of].T
+    offset_row = ca.MX.zeros(1, M) if not offsets else ca.reshape(D[lay.segment_of.tolist()], 1, M)
     inner_offset = ca.reshape(ca.repmat(offset_row, K - 1, 1), 1, (K - 1) * M)
 
     def stack(y: np.ndarray, model: ca.MX, off: ca.MX) -> None:
@@ -520,7 +520,7 @@ def fit(
         fixed={n: float(getattr(base, n)) for n in HELD} | dict(fix),
         delay=int(delay),
         offsets=[float(v) for v in off_hat] if offsets else None,
-        offset_std=[float(math.sqrt(max(v, 0.0)) * unit) for v in off_cov]
+        offset_std=[float(math.sqrt(max(v, 0.0))) for v in off_cov]  # rad: D is not scaled
         if off_cov is not None
         else None,
         at_bound=bound,
