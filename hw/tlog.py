@@ -253,6 +253,33 @@ def round_trip_us(data: TlogData) -> np.ndarray:
     return np.asarray(rtt, dtype=np.int64)
 
 
+def log_rate(data: TlogData) -> tuple[int, float]:
+    """(encoder counts per revolution, control period s) from the log's FURUTA_CONFIG, else
+    2048 counts and 4 ms."""
+    config = data.config or {}
+    counts = int(config.get("counts_per_rev") or DEFAULT_COUNTS_PER_REV)
+    dt = 1.0 / config["rate_hz"] if config.get("rate_hz") else DEFAULT_DT
+    return counts, dt
+
+
+def sample_rows(data: TlogData) -> np.ndarray:
+    """Each state's row, ``seq − first seq`` (lost samples leave gaps).
+
+    Raises ValueError: no state in the log, or the seq does not increase (two device sessions).
+    """
+    seq = data.state_seq
+    if len(seq) == 0:
+        raise ValueError(f"{data.path}: the log holds no FURUTA_STATE")
+    back = np.flatnonzero(np.diff(seq) <= 0)
+    if len(back):
+        i = int(back[0])
+        raise ValueError(
+            f"{data.path}: state seq goes from {seq[i]} to {seq[i + 1]} (record "
+            f"{data.state_record[i + 1]}): the log holds more than one device session"
+        )
+    return seq - seq[0]
+
+
 def tlog_to_episode(
     data: TlogData, counts_per_rev: int = DEFAULT_COUNTS_PER_REV, dt: float = DEFAULT_DT
 ) -> EpisodeResult:
@@ -281,17 +308,7 @@ def tlog_to_episode(
     from ctrlbox.estimators import KalmanRateEstimator
     from ctrlbox.tasks.furuta import reward
 
-    seq = data.state_seq
-    if len(seq) == 0:
-        raise ValueError(f"{data.path}: the log holds no FURUTA_STATE")
-    back = np.flatnonzero(np.diff(seq) <= 0)
-    if len(back):
-        i = int(back[0])
-        raise ValueError(
-            f"{data.path}: state seq goes from {seq[i]} to {seq[i + 1]} (record "
-            f"{data.state_record[i + 1]}): the log holds more than one device session"
-        )
-    rows = seq - seq[0]
+    rows = sample_rows(data)
     n = int(rows[-1]) + 1  # T + 1 samples, received or lost
     step = 2 * math.pi / counts_per_rev
     measured = np.full((n, 2), np.nan)
@@ -349,15 +366,8 @@ def identification_segments(path: str | Path) -> list[Any]:
 
     path = Path(path)
     data = read_tlog(path)
-    config = data.config or {}
-    counts = int(config.get("counts_per_rev") or DEFAULT_COUNTS_PER_REV)
-    dt = 1.0 / config["rate_hz"] if config.get("rate_hz") else DEFAULT_DT
-    seq = data.state_seq
-    if len(seq) == 0:
-        raise ValueError(f"{path}: the log holds no FURUTA_STATE (a .tlog of --target hw?)")
-    if np.any(np.diff(seq) <= 0):
-        raise ValueError(f"{path}: the log holds more than one device session")
-    rows = seq - seq[0]
+    counts, dt = log_rate(data)
+    rows = sample_rows(data)
     n = int(rows[-1]) + 1
     step = 2 * math.pi / counts
     theta, alpha, volts = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
@@ -395,9 +405,7 @@ def replay_tlog(path: str | Path, web: bool = False, **how: Any) -> None:
 
     path = Path(path)
     data = read_tlog(path)
-    config = data.config or {}
-    counts = int(config.get("counts_per_rev") or DEFAULT_COUNTS_PER_REV)
-    dt = 1.0 / config["rate_hz"] if config.get("rate_hz") else DEFAULT_DT
+    counts, dt = log_rate(data)
     episode = tlog_to_episode(data, counts_per_rev=counts, dt=dt)
     with tempfile.TemporaryDirectory(prefix="ctrlbox-tlog-") as tmp:
         rrd = Path(tmp) / f"{path.stem}.rrd"

@@ -37,7 +37,7 @@ from ctrlbox.controllers.base import (
     as_batch,
 )
 from ctrlbox.controllers.lqr import LQRController, lqr_gain
-from ctrlbox.model.furuta import Buffered, furuta_xdot
+from ctrlbox.model.furuta import Buffered, furuta_xdot, rk4
 
 # The QP solvers the real-time iteration can use (``casadi.has_conic`` decides what is there).
 # hpipm exploits the stage structure of the problem (a Riccati recursion); the others see a
@@ -166,15 +166,7 @@ class MPCController(ControllerBase):
         p = self.ctx.model.params
         x, u = ca.SX.sym("x", NX), ca.SX.sym("u")
         f = ca.Function("f", [x, u], [furuta_xdot(p, x, u)])
-        h = o.dt / o.substeps
-        xn = x
-        for _ in range(o.substeps):
-            k1 = f(xn, u)
-            k2 = f(xn + h / 2 * k1, u)
-            k3 = f(xn + h / 2 * k2, u)
-            k4 = f(xn + h * k3, u)
-            xn = xn + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        F = ca.Function("F", [x, u], [xn])
+        F = ca.Function("F", [x, u], [rk4(f, x, u, o.dt, o.substeps)])
         self.first = Buffered(F)
         q = np.sqrt(np.asarray(o.Q, float))
         r_stage = ca.vertcat(

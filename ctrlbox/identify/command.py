@@ -10,7 +10,7 @@ from typing import Annotated, Any
 
 import typer
 
-from ctrlbox.console import err_console, fail, make_console, progress_bar
+from ctrlbox.console import JsonSummary, err_console, fail, make_console, progress_bar
 
 
 def _finite(value: Any) -> Any:
@@ -79,9 +79,7 @@ def identify(
     max_iter: Annotated[
         int, typer.Option(min=1, max=10000, help="Iteration limit (ipopt's, then Gauss-Newton's).")
     ] = 200,
-    json_out: Annotated[
-        bool, typer.Option("--json", help="Also print the numbers as one JSON line on stdout.")
-    ] = False,
+    json_out: JsonSummary = False,
 ) -> None:
     """Fit the plant model's parameters to a rig's logs (grey-box, from the encoder angles).
 
@@ -101,6 +99,7 @@ def identify(
         figure_png,
         poorly_identified,
         preset_text,
+        relative_std,
         report_paths,
         report_text,
         score_rows,
@@ -163,14 +162,14 @@ def identify(
         table = Table(title=f"identified from {', '.join(sources)}")
         for column in ("parameter", "estimate", "95 % interval", "rel. std", "base"):
             table.add_column(column, justify="left" if column == "parameter" else "right")
+        rel = relative_std(result)
         for i, name in enumerate(result.names):
             lo, hi = result.interval(name)
-            rel = result.std[i] / abs(result.estimate[i]) if result.estimate[i] else math.inf
             table.add_row(
                 name,
                 f"{result.estimate[i]:.5g}",
                 f"[{lo:.4g}, {hi:.4g}]",
-                f"{rel:.1%}",
+                f"{rel[i]:.1%}",
                 f"{getattr(nominal, name):.4g}",
             )
         console.print(table)

@@ -48,7 +48,7 @@ import casadi as ca
 import numpy as np
 
 from ctrlbox.identify.logs import Segment
-from ctrlbox.model.furuta import furuta_xdot
+from ctrlbox.model.furuta import furuta_xdot, rk4
 from ctrlbox.model.params import FurutaParams
 
 # The parameters a fit estimates unless fixed, and the ones it always holds (the scale).
@@ -161,15 +161,7 @@ def step_function(
     x, u = ca.SX.sym("x", 4), ca.SX.sym("u")
     extra = [] if z is None else [z]
     f = ca.Function("xdot", [x, u, *extra], [furuta_xdot(params, x, u)])
-    substeps = substeps or SUBSTEPS
-    h = dt / substeps
-    xn = x
-    for _ in range(substeps):
-        k1 = f(xn, u, *extra)
-        k2 = f(xn + h / 2 * k1, u, *extra)
-        k3 = f(xn + h / 2 * k2, u, *extra)
-        k4 = f(xn + h * k3, u, *extra)
-        xn = xn + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    xn = rk4(lambda xk, uk: f(xk, uk, *extra), x, u, dt, substeps or SUBSTEPS)
     return ca.Function("step", [x, u, *extra], [xn])
 
 
@@ -216,8 +208,7 @@ def _layout(segments: Sequence[Segment], K: int, delay: int) -> _Layout:
         y = np.full((2, length), np.nan)
         y[0, :N], y[1, :N] = s.theta, s.alpha
         u = np.zeros(length)
-        shifted = np.concatenate([np.zeros(delay), s.voltage])[:N]
-        u[:N] = shifted
+        u[:N] = s.delayed_voltage(delay)
         # First guess: angles as measured (gaps filled), rates from a Savitzky-Golay derivative.
         filled = np.empty((2, N))
         k = np.arange(N)
@@ -349,8 +340,9 @@ def fit(
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
+    J_r = ca.jacobian(r, w)  # the solvers' and the covariance's
     residuals = ca.Function("residuals", [w], [r, g])
-    jacobians = ca.Function("jacobians", [w], [ca.jacobian(r, w), ca.jacobian(g, w)])
+    jacobians = ca.Function("jacobians", [w], [J_r, ca.jacobian(g, w)])
 
     def sparse(m: ca.DM) -> sp.csc_matrix:
         m = ca.DM(m)
@@ -416,7 +408,6 @@ def fit(
     # A Gauss-Newton Hessian (JᵀJ, no second derivatives): the least-squares structure, which
     # converges in a few iterations where ipopt's exact Hessian of the RK4 chain takes hundreds.
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", g.shape[0])
-    J_r = ca.jacobian(r, w)
     gauss_newton = ca.Function(
         "gauss_newton",
         [w, ca.MX.sym("p", 0), lam_f, lam_g],

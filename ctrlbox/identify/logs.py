@@ -44,6 +44,10 @@ class Segment:
     def samples(self) -> int:
         return len(self.theta)
 
+    def delayed_voltage(self, delay: int) -> np.ndarray:
+        """(N,) the voltage as a motor ``delay`` samples late sees it (0 V before the first)."""
+        return np.concatenate([np.zeros(delay), self.voltage])[: self.samples]
+
     @property
     def upright(self) -> bool:
         """Most samples within 90° of upright (closed-loop data about the inverted pendulum)."""

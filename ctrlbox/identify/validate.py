@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ctrlbox.identify.fit import interval_function, step_function
+from ctrlbox.identify.fit import SUBSTEPS, interval_function, step_function
 from ctrlbox.identify.logs import Segment
 from ctrlbox.model import FurutaModel, FurutaParams
 
@@ -40,10 +40,6 @@ class Score:
     one_step: tuple[float, float]
     horizon: tuple[float, float]
     windows: int
-
-
-def _shifted(segment: Segment, delay: int) -> np.ndarray:
-    return np.concatenate([np.zeros(delay), segment.voltage])[: segment.samples]
 
 
 def _fit_percent(y: np.ndarray, y_hat: np.ndarray) -> float:
@@ -73,7 +69,7 @@ def score(params: FurutaParams, segment: Segment, delay: int = 0) -> Score:
     from scipy.optimize import least_squares
 
     dt, N = segment.dt, segment.samples
-    u = _shifted(segment, delay)
+    u = segment.delayed_voltage(delay)
     y = np.column_stack([segment.theta, segment.alpha])
     W = max(2, round(WINDOW_S / dt))
     H = max(1, round(HORIZON_S / dt))
@@ -110,7 +106,7 @@ def score(params: FurutaParams, segment: Segment, delay: int = 0) -> Score:
 
     # Free run: the start state from the first window, then the whole log open loop.
     x_start = estimate(0, min(W + 1, N))
-    model = FurutaModel(params, substeps=4)
+    model = FurutaModel(params, substeps=SUBSTEPS)  # the fit's integrator
     with np.errstate(all="ignore"):
         run = model.rollout(x_start, u[None, : N - 1], dt)[0]
     fit_pct = tuple(_fit_percent(y[:, j], run[:, j]) for j in range(2))

@@ -7,6 +7,7 @@ CasADi function buffers, so the simulation hot path pays no per-call argument co
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import cached_property
 from typing import Any
 
@@ -55,6 +56,21 @@ def furuta_xdot(params: FurutaParams | Any, x: ca.SX, u: ca.SX) -> ca.SX:
     theta_ddot = (c * X - b * Y) / d
     alpha_ddot = (a * Y - b * X) / d
     return ca.vertcat(theta_dot, alpha_dot, theta_ddot, alpha_ddot)
+
+
+def rk4(f: Callable[[Any, Any], Any], x: Any, u: Any, dt: Any, substeps: int) -> Any:
+    """``x`` after ``dt`` at constant ``u`` by classical Runge–Kutta, ``substeps`` steps of
+    ``f(x, u) = ẋ`` (CasADi symbols or functions): the one integrator of the model, the MPC and
+    the identification."""
+    h = dt / substeps
+    xn = x
+    for _ in range(substeps):
+        k1 = f(xn, u)
+        k2 = f(xn + h / 2 * k1, u)
+        k3 = f(xn + h / 2 * k2, u)
+        k4 = f(xn + h * k3, u)
+        xn = xn + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return xn
 
 
 def furuta_energy(params: FurutaParams, x: ca.SX) -> ca.SX:
@@ -153,14 +169,7 @@ class FurutaModel:
             viscous = furuta_xdot(self.params.replace(Cr=0.0, Cp=0.0), x, u)
             self.f_jac_viscous = jacobians("linearization_viscous", viscous)
         if integrator == "rk4":
-            h = dt / self.substeps
-            xn = x
-            for _ in range(self.substeps):
-                k1 = self.f_xdot(xn, u)
-                k2 = self.f_xdot(xn + h / 2 * k1, u)
-                k3 = self.f_xdot(xn + h / 2 * k2, u)
-                k4 = self.f_xdot(xn + h * k3, u)
-                xn = xn + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            xn = rk4(self.f_xdot, x, u, dt, self.substeps)
         else:
             # Semi-implicit (symplectic) Euler: rates first, then angles with the new rates.
             acc = xdot[2:4]
