@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.ctrlbox-installed
 PYTHON ?= python3
 
-.PHONY: setup demo test test-slow readme-examples soak browser-deps bench bench-save acceptance-learned acceptance-identify grid grid-status report \
+.PHONY: setup demo test test-slow readme-examples soak browser-deps bench bench-save acceptance-learned acceptance-identify identify-coverage grid grid-status report \
 	pretrained \
 	lint format clean
 
@@ -85,6 +85,10 @@ acceptance-learned: $(STAMP)
 # System identification on three emulated rigs (issue 19): ten minutes of two cores.
 acceptance-identify: $(STAMP)
 	$(VENV)/bin/python scripts/identify_acceptance.py
+
+# How often identify's 95 % intervals cover the truth: 20 noisy excitations of one rig (~15 min).
+identify-coverage: $(STAMP)
+	$(VENV)/bin/python scripts/identify_acceptance.py --coverage 20 --rig $(or $(RIG),weak-motor)
 
 # The reference firmware and its simulated bench (hw/firmware). Its Debian tools are installed
 # when missing and possible (as root, as CI runs); where they cannot be had, the MCU tests skip

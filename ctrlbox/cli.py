@@ -445,6 +445,7 @@ def excite(
         typer.Option("--option", "-o", help="Signal option KEY=VALUE (repeatable)."),
     ] = None,
     params: ParamsOption = "paper",
+    seed: Annotated[int, typer.Option(help="Seed of the start state and sensor noise.")] = 0,
     record: RecordOption = None,
     json_out: JsonSummary = False,
 ) -> None:
@@ -464,6 +465,7 @@ def excite(
         option=[*signal_options, *(option or [])],
         duration=duration,
         params=params,
+        seed=seed,
         record=record,
         json_out=json_out,
     )

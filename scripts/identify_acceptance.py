@@ -8,17 +8,28 @@ hw`` (its ``.tlog``); ``ctrlbox identify`` on each log, with a held-out multisin
 each on the true rig for 30 episodes (``run --params ... --plant truth.toml``). Prints the
 tables and writes them, with every number, to ``OUT/identify-acceptance.json`` (OUT defaults to
 ``runs/identify-acceptance``).
+
+``--coverage N [--rig NAME]`` (``make identify-coverage``) measures instead how often the 95 %
+intervals cover the truth: N simulated excitations of one rig (the same PRBS, sensor noise
+drawn by ``--seed`` 1..N), each identified, then per parameter the share of intervals that
+cover and the spread of ``z = (estimate - truth) / std`` (1 when the intervals are right).
+Resumable (one JSON per seed under ``OUT/coverage-RIG``); about a minute a seed per core.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import math
 import os
 import select
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+import numpy as np
 
 from ctrlbox.identify.fit import ESTIMATED
 from ctrlbox.model import FurutaParams
@@ -70,16 +81,101 @@ def hw_excite(folder: Path, truth: str) -> Path:
     return folder / "hw.tlog"
 
 
+def truth_of(name: str) -> FurutaParams:
+    """The rig's true parameters: the paper's preset with the rig's changes."""
+    changes = RIGS[name][0]
+    truth = FurutaParams().replace(**changes)
+    # Jp follows a changed pendulum (a thin rod), as FurutaParams derives it.
+    if "Mp" in changes or "Lp" in changes:
+        truth = truth.replace(Jp=truth.Mp * truth.Lp**2 / 12.0)
+    return truth
+
+
+def z_scores(fit: dict, truth: dict) -> dict:
+    """Per parameter: z = (estimate - truth) / std, and whether the 95 % interval covers."""
+    rows = {}
+    for p, est in fit["estimates"].items():
+        lo, hi = est["interval_95"]
+        rows[p] = {
+            "estimate": est["value"],
+            "truth": truth[p],
+            "rel_error": (est["value"] - truth[p]) / truth[p] if truth[p] else None,
+            "covered": lo <= truth[p] <= hi,
+            "z": (est["value"] - truth[p]) / est["std"] if est["std"] else None,
+        }
+    return rows
+
+
+def coverage(name: str, seeds: int, workers: int) -> None:
+    """The intervals' coverage over ``seeds`` independent noisy excitations of rig ``name``."""
+    folder = OUT / f"coverage-{name}"
+    folder.mkdir(parents=True, exist_ok=True)
+    truth = truth_of(name)
+    (folder / "truth.toml").write_text(truth.to_toml())
+    true = {n: getattr(truth, n) for n in ESTIMATED}
+
+    def one(seed: int) -> dict:
+        done = folder / f"seed{seed}.json"
+        if done.is_file():
+            return json.loads(done.read_text())
+        log = f"seed{seed}.rrd"
+        ctrlbox("excite", "--signal", "prbs", "--amplitude", "1.5", "--duration", "20",
+                "--params", "truth.toml", "--sensor-model", "--sensor-noise", "0.5",
+                "--seed", str(seed), "--record", log, cwd=folder)  # fmt: skip
+        fit = ctrlbox("identify", log, "--out", f"seed{seed}.toml", *RIGS[name][1], cwd=folder)
+        rows = z_scores(fit, true)
+        tmp = done.with_suffix(".part")
+        tmp.write_text(json.dumps(rows) + "\n")
+        tmp.replace(done)
+        (folder / log).unlink()
+        return rows
+
+    with ThreadPoolExecutor(workers) as pool:
+        runs = []
+        for seed, rows in zip(range(1, seeds + 1), pool.map(one, range(1, seeds + 1)), strict=True):
+            runs.append(rows)
+            zs = " ".join(f"{p} {r['z'] if r['z'] is not None else math.nan:+.2f}"
+                          for p, r in rows.items())  # fmt: skip
+            print(f"seed {seed}: {zs}", flush=True)
+    lines = [
+        f"\n## {name}: {seeds} noisy excitations (sensor noise 0.5 counts, seeds 1-{seeds})",
+        "| parameter | truth | covered | z mean | z std | max abs z |",
+        "|---|---|---|---|---|---|",
+    ]
+    summary = {}
+    for p in runs[0]:
+        z = np.array([math.nan if r[p]["z"] is None else r[p]["z"] for r in runs], float)
+        cover = sum(r[p]["covered"] for r in runs)
+        summary[p] = {"covered": cover, "of": seeds, "z_mean": float(np.nanmean(z)),
+                      "z_std": float(np.nanstd(z, ddof=1)) if seeds > 1 else math.nan,
+                      "z_max": float(np.nanmax(np.abs(z)))}  # fmt: skip
+        s = summary[p]
+        lines.append(f"| {p} | {true[p]:.4g} | {cover}/{seeds} | {s['z_mean']:+.2f} | "
+                     f"{s['z_std']:.2f} | {s['z_max']:.2f} |")  # fmt: skip
+    total = sum(s["covered"] for s in summary.values())
+    lines.append(f"all intervals: {total} of {seeds * len(summary)} cover "
+                 f"({total / (seeds * len(summary)):.1%}; 95 % expected)")  # fmt: skip
+    print("\n".join(lines))
+    out = folder / "coverage.json"
+    out.write_text(json.dumps({"rig": name, "seeds": seeds, "parameters": summary}, indent=1))
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--coverage", type=int, metavar="N", help="coverage study of N seeds")
+    parser.add_argument("--rig", choices=sorted(RIGS), default="weak-motor")
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    if args.coverage is not None:
+        if not 1 <= args.coverage <= 1000:
+            parser.error("--coverage takes 1 to 1000 seeds")
+        return coverage(args.rig, args.coverage, max(1, args.workers))
     OUT.mkdir(parents=True, exist_ok=True)
     results: dict = {}
-    for name, (changes, fix) in RIGS.items():
+    for name, (_, fix) in RIGS.items():
         folder = OUT / name
         folder.mkdir(exist_ok=True)
-        truth = FurutaParams().replace(**changes)
-        # Jp follows a changed pendulum (a thin rod), as FurutaParams derives it.
-        if "Mp" in changes or "Lp" in changes:
-            truth = truth.replace(Jp=truth.Mp * truth.Lp**2 / 12.0)
+        truth = truth_of(name)
         (folder / "truth.toml").write_text(truth.to_toml())
         noisy = ["--params", "truth.toml", "--sensor-model", "--sensor-noise", "0.5"]
         started = time.perf_counter()
@@ -92,17 +188,7 @@ def main() -> None:
         for log, out in (("sim.rrd", "sim-id.toml"), (tlog.name, "hw-id.toml")):
             fit = ctrlbox("identify", log, "--out", out, *fix, "--validate", "held-out.rrd",
                           cwd=folder)  # fmt: skip
-            rows = {}
-            for p, est in fit["estimates"].items():
-                true = rig["truth"][p]
-                lo, hi = est["interval_95"]
-                rows[p] = {
-                    "estimate": est["value"],
-                    "truth": true,
-                    "rel_error": (est["value"] - true) / true if true else None,
-                    "covered": lo <= true <= hi,
-                    "z": (est["value"] - true) / est["std"] if est["std"] else None,
-                }
+            rows = z_scores(fit, rig["truth"])
             held = fit["validation"][0]
             closed = {}
             for design in (out, "paper"):

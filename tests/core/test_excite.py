@@ -107,3 +107,26 @@ def test_the_excite_command_runs_the_controller_and_refuses_a_bad_signal_in_one_
     assert p.returncode == 2 and "chirp, prbs, multisine" in one_line_error(p)
     p = ctrlbox("excite", "--around", "upright", "-o", "stabilizer=nope")
     assert p.returncode == 2 and "valid controllers" in one_line_error(p)
+
+
+def test_the_seed_draws_the_sensor_noise_and_the_same_seed_repeats_it(tmp_path):
+    """Repeated excitations of one rig differ only where the seed says (a coverage study of the
+    identification's intervals needs independent noise on the same signal)."""
+    from clitools import ctrlbox
+
+    from ctrlbox.identify.logs import read_rrd
+
+    def angles(seed: int, name: str) -> np.ndarray:
+        rrd = tmp_path / name
+        p = ctrlbox(
+            "excite", "--signal", "prbs", "--amplitude", "0.5", "--duration", "0.4",
+            "--sensor-model", "--sensor-noise", "0.5", "--seed", str(seed), "--record", str(rrd),
+        )  # fmt: skip
+        assert p.returncode == 0, p.stderr
+        (segment,) = read_rrd(rrd)
+        return np.column_stack([segment.theta, segment.alpha, segment.voltage])
+
+    a, again, b = angles(1, "a.rrd"), angles(1, "again.rrd"), angles(2, "b.rrd")
+    np.testing.assert_array_equal(a, again)
+    np.testing.assert_array_equal(a[:, 2], b[:, 2])  # the same signal
+    assert np.mean(a[:, :2] != b[:, :2]) > 0.3  # other noise: most readings differ
