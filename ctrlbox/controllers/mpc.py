@@ -225,6 +225,8 @@ class MPCController(ControllerBase):
             # limit. ±1e4 (rad, rad/s, V on a step) is as inactive and converges in ~5.
             qp_opts["inf"] = 1e4
             tol = {f"res_{k}_max": QP_TOL for k in "gbdm"}  # stationarity, eq., ineq., compl.
+            # (speed_abs is ~25 % faster, but its steps were 2.5e-3 off ipopt's plan after the
+            # SQP steps of tests/core/test_mpc.py's far-from-upright start; speed's are not.)
             qp_opts["hpipm"] = {"iter_max": o.qp_iter, "mode": "speed", **tol}
         elif o.qp == "osqp":
             osqp = {"eps_abs": QP_TOL, "eps_rel": QP_TOL, "max_iter": 100 * o.qp_iter}
@@ -251,6 +253,8 @@ class MPCController(ControllerBase):
         # its first solution again on later calls here (CasADi 3.8.2).
         self._qp_sp = (self.qp.sparsity_in("h"), self.qp.sparsity_in("a"))
         self._qp_args = [np.zeros(self.qp.nnz_in(i)) for i in range(7)]
+        assert self.qp.name_in()[:7] == ["h", "g", "a", "lba", "uba", "lbx", "ubx"]
+        self._qp_rest = [ca.DM()] * (self.qp.n_in() - 7)  # x0, lam_x0, lam_a0, q, p: unused
 
     def _ipopt_solver(self, max_iter: int, max_time: float, warm: bool) -> ca.Function:
         ipopt: dict[str, Any] = {"print_level": 0, "sb": "yes", "max_iter": max_iter, "tol": 1e-8}
@@ -426,11 +430,11 @@ class MPCController(ControllerBase):
         qa[5][:NX] = qa[6][:NX] = x - w[:NX]  # feedback: the estimate enters here only
         sp_h, sp_a = self._qp_sp
         # (A DM from a list is built in half the time of one from an array here.)
+        # (A list of inputs is converted faster than a dict: ~0.3 ms a call at N = 50.)
         sol = self.qp.call(
-            {"h": ca.DM(sp_h, H.tolist()), "g": grad, "a": ca.DM(sp_a, A.tolist()),
-             "lba": qa[3], "uba": qa[4], "lbx": qa[5], "ubx": qa[6]}
-        )  # fmt: skip
-        dw = np.asarray(sol["x"]).reshape(-1)
+            [ca.DM(sp_h, H.tolist()), grad, ca.DM(sp_a, A.tolist()), *qa[3:], *self._qp_rest]
+        )
+        dw = np.asarray(sol[0]).reshape(-1)
         self.feedback_us.append((time.perf_counter_ns() - t1) / 1e3)
         ck = self.check
         ck.args[0][:] = dw
