@@ -262,6 +262,15 @@ def build_report(inp: Inputs, out: Path) -> Path:
         "",
         paper_table(inp, "replay"),
         "",
+        "## An optimal expert: the MPC's swing-up (not in the paper)",
+        "",
+        "The nonlinear MPC (`ctrlbox run -c mpc`: multiple shooting, a 1 s plan, one SQP step "
+        "a tick) swings up and balances in one controller; its demonstrations are optimal, "
+        "smooth and noise-free, the case where the sequence models failed on the LQR's "
+        "stabilization data. Does DT or DLSTM learn this expert's swing-up?",
+        "",
+        paper_table(inp, "mpc"),
+        "",
         "## The rig (emulated Furuta pendulum over the serial protocol, in real time)",
         "",
         "Each row runs its cell's checkpoint with `ctrlbox run --target hw` against `ctrlbox "
