@@ -35,6 +35,9 @@ from ctrlbox.identify.fit import ESTIMATED
 from ctrlbox.model import FurutaParams
 
 BIN = Path(sys.executable).parent
+# The fitted excitation (on sim and on hw) and the simulated encoders, one place for every run.
+PRBS = ("excite", "--signal", "prbs", "--amplitude", "1.5", "--duration", "20")
+NOISY = ("--params", "truth.toml", "--sensor-model", "--sensor-noise", "0.5")
 OUT = Path(os.environ.get("OUT", "runs/identify-acceptance"))
 RIGS = {
     # a heavier and longer pendulum (its mass weighed: --fix Mp)
@@ -71,10 +74,7 @@ def hw_excite(folder: Path, truth: str) -> Path:
         ready, _, _ = select.select([emulator.stdout], [], [], 30)
         if not ready or not emulator.stdout.readline().startswith("listening on"):
             raise SystemExit("the emulator did not start")
-        ctrlbox(
-            "excite", "--signal", "prbs", "--amplitude", "1.5", "--duration", "20",
-            "--target", "hw", "--port", str(link), "--tlog", "hw.tlog", cwd=folder,
-        )  # fmt: skip
+        ctrlbox(*PRBS, "--target", "hw", "--port", str(link), "--tlog", "hw.tlog", cwd=folder)
     finally:
         emulator.terminate()
         emulator.wait(timeout=10)
@@ -119,9 +119,7 @@ def coverage(name: str, seeds: int, workers: int) -> None:
         if done.is_file():
             return json.loads(done.read_text())
         log = f"seed{seed}.rrd"
-        ctrlbox("excite", "--signal", "prbs", "--amplitude", "1.5", "--duration", "20",
-                "--params", "truth.toml", "--sensor-model", "--sensor-noise", "0.5",
-                "--seed", str(seed), "--record", log, cwd=folder)  # fmt: skip
+        ctrlbox(*PRBS, *NOISY, "--seed", str(seed), "--record", log, cwd=folder)
         fit = ctrlbox("identify", log, "--out", f"seed{seed}.toml", *RIGS[name][1], cwd=folder)
         rows = z_scores(fit, true)
         tmp = done.with_suffix(".part")
@@ -177,12 +175,10 @@ def main() -> None:
         folder.mkdir(exist_ok=True)
         truth = truth_of(name)
         (folder / "truth.toml").write_text(truth.to_toml())
-        noisy = ["--params", "truth.toml", "--sensor-model", "--sensor-noise", "0.5"]
         started = time.perf_counter()
-        ctrlbox("excite", "--signal", "prbs", "--amplitude", "1.5", "--duration", "20",
-                *noisy, "--record", "sim.rrd", cwd=folder)  # fmt: skip
+        ctrlbox(*PRBS, *NOISY, "--record", "sim.rrd", cwd=folder)
         ctrlbox("excite", "--signal", "multisine", "--amplitude", "1.5", "--duration", "10",
-                *noisy, "--record", "held-out.rrd", cwd=folder)  # fmt: skip
+                *NOISY, "--record", "held-out.rrd", cwd=folder)  # fmt: skip
         tlog = hw_excite(folder, "truth.toml")
         rig: dict = {"truth": {n: getattr(truth, n) for n in ESTIMATED}, "fits": {}}
         for log, out in (("sim.rrd", "sim-id.toml"), (tlog.name, "hw-id.toml")):
