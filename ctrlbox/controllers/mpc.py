@@ -50,6 +50,7 @@ HANGING = (0.2, 1.0)
 COLD_MAX_ITER = 3000
 DEFECT_TOL = 0.05  # rad, rad/s: the most a plan's first interval may miss the model by
 FEAS_TOL = 1e-6  # a QP step (RTI) or an iterate (ipopt) must meet its constraints this closely
+HPIPM_MU0 = 1.0  # HPIPM's initial barrier parameter (see _build)
 QP_TOL = 1e-7  # the QP solvers' tolerances (a Newton-type step's residuals: plenty for RTI)
 
 
@@ -236,6 +237,17 @@ class MPCController(ControllerBase):
         elif o.qp == "proxqp":
             qp_opts["proxqp"] = {"max_iter": o.qp_iter, "eps_abs": QP_TOL}
         self.qp = ca.conic("mpc_qp", o.qp, {"h": H.sparsity(), "a": Ag.sparsity()}, qp_opts)
+        # A tick on a shifted plan (not a cold start) solves a QP near the last one, whose
+        # duals are small: HPIPM's first barrier value (mu0, 10 by default here) is far above
+        # them and costs it two iterations; 1 takes 4-5 a tick instead of 6 (swing-up and
+        # stabilize, N = 50), the same steps. A cold start keeps the default (with 1 it fell
+        # back 83 times at a handover's capture instead of 4).
+        self.qp_warm = self.qp
+        if o.qp == "hpipm":
+            warm = {**qp_opts, "hpipm": {**qp_opts["hpipm"], "mu0": HPIPM_MU0}}
+            self.qp_warm = ca.conic(
+                "mpc_qp_warm", o.qp, {"h": H.sparsity(), "a": Ag.sparsity()}, warm
+            )
         # A QP step is applied when it is finite and feasible for the QP's constraints to
         # FEAS_TOL (whatever the solver's status says; short of its tolerance it is counted).
         dw, Asym = ca.SX.sym("dw", self.nw), ca.SX.sym("A", Ag.sparsity())
@@ -391,7 +403,7 @@ class MPCController(ControllerBase):
         iters = 1 + (self.options.warmup_iter if cold else 0)
         converged = True
         for _ in range(iters):
-            step = self._sqp_step(w, x)
+            step = self._sqp_step(w, x, self.qp if cold else self.qp_warm)
             if step is None:
                 return None
             w = w + step[0]
@@ -411,7 +423,9 @@ class MPCController(ControllerBase):
             return self._fallback(x)
         return float(w[NX])
 
-    def _sqp_step(self, w: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, bool] | None:
+    def _sqp_step(
+        self, w: np.ndarray, x: np.ndarray, qp: ca.Function
+    ) -> tuple[np.ndarray, bool] | None:
         """One Gauss-Newton SQP step from ``w`` with x₀ = ``x``: preparation, then feedback.
 
         Returns the step and whether the QP solver met its tolerance, or None when the step
@@ -431,7 +445,7 @@ class MPCController(ControllerBase):
         sp_h, sp_a = self._qp_sp
         # (A DM from a list is built in half the time of one from an array here.)
         # (A list of inputs is converted faster than a dict: ~0.3 ms a call at N = 50.)
-        sol = self.qp.call(
+        sol = qp.call(
             [ca.DM(sp_h, H.tolist()), grad, ca.DM(sp_a, A.tolist()), *qa[3:], *self._qp_rest]
         )
         dw = np.asarray(sol[0]).reshape(-1)
@@ -444,7 +458,7 @@ class MPCController(ControllerBase):
         ck()
         if not ck.res[0][0] <= FEAS_TOL:  # NaN too
             return None
-        return dw, bool(self.qp.stats().get("success", False))
+        return dw, bool(qp.stats().get("success", False))
 
     def _follow(self, w: np.ndarray, x: np.ndarray) -> np.ndarray:
         """The estimate with α moved by whole turns next to the plan's (costs are periodic)."""
