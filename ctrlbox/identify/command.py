@@ -96,6 +96,7 @@ def identify(
     from ctrlbox.identify.logs import read_logs
     from ctrlbox.identify.report import (
         SCORE_HEADER,
+        correlated,
         figure_png,
         poorly_identified,
         preset_text,
@@ -178,6 +179,14 @@ def identify(
             f"{result.fisher_condition:.3g}; least-excited direction {weakest_direction(result)}",
             highlight=False,
         )
+        if correlated(result):
+            err_console.print(
+                f"[yellow]warning:[/] the residuals are not white noise (lag-1 autocorrelation "
+                f"θ {result.lag1[0]:.2f}, α {result.lag1[1]:.2f}): the model misses something "
+                f"(a delay: --delay; an offset: --offsets; a friction) and the intervals, "
+                f"which assume white noise, are too narrow",
+                highlight=False,
+            )
         poor = poorly_identified(result)
         if poor:
             err_console.print(

@@ -29,9 +29,11 @@ covariance is ``σ² [[JᵀJ, Gᵀ], [G, 0]]⁻¹`` (its upper-left block; the G
 approximation of a constrained least-squares problem), ``σ²`` the residuals' variance; the
 95 % intervals are ±1.96 standard deviations. The Fisher information of the parameters in
 relative units (each divided by its estimate, or by a floor for a friction near 0) gives the
-condition number and the least-excited direction. The intervals assume white measurement noise:
-a slowly moving angle quantized by an encoder has correlated errors, and the intervals are then
-too narrow (the tests measure how much).
+condition number and the least-excited direction. The intervals assume white measurement
+noise; the residuals' lag-1 autocorrelation (``Fit.lag1``) says whether they are: on the
+simulated encoders (noise and quantization) it is within ±0.03 and the intervals cover the
+truth as often as they claim (``make identify-coverage``); above :data:`CORRELATED` (a model
+error, a delay not given) ``identify`` warns that they are too narrow.
 """
 
 from __future__ import annotations
@@ -74,6 +76,11 @@ NODE_STEPS = 20  # samples between shooting nodes (0.08 s at 250 Hz)
 SUBSTEPS = 4  # RK4 substeps per sample period: the project's simulation (FurutaModel), which
 # a rig's Coulomb friction needs (its smooth law is stiff near rest: 2 substeps diverge)
 Z95 = 1.959963984540054  # the normal distribution's two-sided 95 % quantile
+# Above this lag-1 autocorrelation the residuals are not white noise (a model error, a delay
+# not given, slow drift): the intervals, which assume white noise, are then too narrow. White
+# residuals of N samples scatter by 1/√N (0.014 for 5,000); measured: 0.01-0.03 on the noisy
+# simulated excitations, 0.97 on a log with a two-sample motor delay fitted without --delay.
+CORRELATED = 0.2
 
 
 @dataclass
@@ -87,6 +94,8 @@ class Fit:
     weakest : the least-excited direction (unit vector over ``names``, relative units).
     sigma : the angle residuals' standard deviation, rad.
     rms : per segment, the (θ, α) residuals' RMS, rad.
+    lag1 : the (θ, α) residuals' lag-1 autocorrelation, pooled over the segments: near 0 when
+        they are the encoders' white noise, as the intervals assume (:data:`CORRELATED`).
     fitted : per segment, the fitted trajectory's angles (N, 2).
     offsets : per segment, the estimated α offset (rad), or None when not estimated.
     at_bound : the estimated fields that ended on a bound (a friction at 0).
@@ -102,6 +111,7 @@ class Fit:
     weakest: np.ndarray
     sigma: float
     rms: list[tuple[float, float]]
+    lag1: tuple[float, float]
     fitted: list[np.ndarray]
     segments: list[Segment]
     fixed: dict[str, float]
@@ -478,7 +488,7 @@ def fit(
     pred_hat, end_hat = interval.map(M)(X_hat, lay.u, w_hat[:P])
     pred_hat, end_hat = np.asarray(pred_hat), np.asarray(end_hat)
     off_hat = w_hat[P : P + n_off] if offsets else np.zeros(S)
-    fitted, rms = [], []
+    fitted, rms, lagged = [], [], [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
     for s_index, s in enumerate(segments):
         cols = range(lay.starts[s_index], lay.starts[s_index] + lay.counts[s_index])
         pieces = []
@@ -492,6 +502,12 @@ def fit(
         measured = np.column_stack([s.theta, s.alpha])
         e = measured - traj
         rms.append(tuple(float(np.sqrt(np.nanmean(e[:, j] ** 2))) for j in range(2)))
+        for j in range(2):  # Σ e_k e_{k+1}, Σ e_k², over pairs of measured samples
+            d = e[:, j] - np.nanmean(e[:, j])
+            pair = np.isfinite(d[1:]) & np.isfinite(d[:-1])
+            lagged[j][0] += float(np.sum(d[1:][pair] * d[:-1][pair]))
+            lagged[j][1] += float(np.nansum(d**2))
+    lag1 = tuple(a / b if b > 0 else 0.0 for a, b, _ in lagged)
 
     identified = base.replace(**{n: float(v) for n, v in zip(free, estimate, strict=True)})
     bound = [n for i, n in enumerate(free) if not lower[i] + 1e-6 < w_hat[i] < upper[i] - 1e-6]
@@ -506,6 +522,7 @@ def fit(
         weakest=weakest,
         sigma=math.sqrt(s2) * unit,
         rms=rms,
+        lag1=lag1,
         fitted=fitted,
         segments=list(segments),
         fixed={n: float(getattr(base, n)) for n in HELD} | dict(fix),

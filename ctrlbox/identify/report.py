@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from ctrlbox.identify.fit import UNITS, Fit
+from ctrlbox.identify.fit import CORRELATED, UNITS, Fit
 from ctrlbox.identify.validate import Score
 
 POORLY = 0.5  # a relative standard deviation above this: the data do not pin the parameter
@@ -38,6 +38,11 @@ def report_paths(out: Path) -> tuple[Path, Path]:
 def relative_std(fit: Fit) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(fit.estimate != 0, fit.std / np.abs(fit.estimate), np.inf)
+
+
+def correlated(fit: Fit) -> bool:
+    """Whether the residuals are far from white noise (their intervals then too narrow)."""
+    return max(abs(v) for v in fit.lag1) > CORRELATED
 
 
 def poorly_identified(fit: Fit) -> list[str]:
@@ -67,6 +72,8 @@ def preset_text(fit: Fit, sources: Sequence[str]) -> str:
         "# Estimated fields: value, then its 95 % interval (normal approximation, white noise",
         "# assumed). Fixed fields are the base preset's or --fix's; the data fix only products",
         "# with Mp (the scale), so Mp, g and Rm are held.",
+        f"# residuals' lag-1 autocorrelation: θ {fit.lag1[0]:.2f}, α {fit.lag1[1]:.2f}"
+        + (" (not white noise: the intervals are too narrow)" if correlated(fit) else ""),
     ]
     if fit.delay:
         rows.append(f"# input delay: {fit.delay} sample(s)")
@@ -178,7 +185,14 @@ def report_text(
             f"Fitted to {', '.join(sources)}: {len(fit.segments)} segment(s), "
             f"{sum(s.samples for s in fit.segments)} samples; the fit "
             f"{'converged' if fit.success else 'did NOT converge'} in {fit.iterations} "
-            f"iterations ({fit.seconds:.0f} s). Angle residuals σ = {fit.sigma * 1e3:.3g} mrad.",
+            f"iterations ({fit.seconds:.0f} s). Angle residuals σ = {fit.sigma * 1e3:.3g} mrad, "
+            f"lag-1 autocorrelation θ {fit.lag1[0]:.2f}, α {fit.lag1[1]:.2f}"
+            + (
+                " (not white noise: the model misses something, and the intervals, which assume "
+                "white noise, are too narrow)."
+                if correlated(fit)
+                else " (white noise, as the intervals assume)."
+            ),
             "",
             "| parameter | estimate | 95 % interval | rel. std | unit |",
             "|---|---|---|---|---|",
@@ -245,6 +259,7 @@ def summary(fit: Fit | None, scores: Sequence[tuple[Score, Score]] = ()) -> dict
         }
         data["fixed"] = fit.fixed
         data["sigma_rad"] = fit.sigma
+        data["residual_lag1"] = list(fit.lag1)
         data["fisher_condition"] = fit.fisher_condition
         data["correlation"] = np.round(fit.correlation, 6).tolist()
         data["converged"] = fit.success

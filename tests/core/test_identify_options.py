@@ -59,3 +59,18 @@ def test_without_the_delay_the_fit_is_worse_and_biased(fits):
     km = wrong.names.index("km")
     # the late motor biases the motor's constant several times more than the right fit errs
     assert abs(wrong.estimate[km] - TRUTH.km) > 5 * abs(right.estimate[km] - TRUTH.km)
+
+
+def test_the_residuals_whiteness_tells_a_right_model_from_a_wrong_one(fits):
+    # The right fit leaves the encoders' white noise (lag-1 autocorrelation ~1/√N of 0); the
+    # one without the motor's delay leaves a slow, correlated error, which identify flags
+    # (its intervals, made for white noise, would be too narrow).
+    from ctrlbox.identify.fit import CORRELATED
+    from ctrlbox.identify.report import correlated, preset_text
+
+    right, wrong = fits
+    assert max(abs(v) for v in right.lag1) < 0.1, right.lag1
+    assert max(wrong.lag1) > 2 * CORRELATED, wrong.lag1
+    assert not correlated(right) and correlated(wrong)
+    assert "not white noise" in preset_text(wrong, ["log"])
+    assert "not white noise" not in preset_text(right, ["log"])
