@@ -10,6 +10,7 @@ from ctrlbox.analysis.report.stats import (
     FAILS,
     HOLDS,
     ahead,
+    count_below,
     paired,
     seed_state,
     seed_text,
@@ -185,11 +186,27 @@ def _timestep_statements(inp: Inputs) -> tuple[list[str], list[str]]:
             for init, g in present
             if {seed_state(_seed_dict(g)), b_state} == {"holds", "falls"}
         ]
-        verdict = (
-            f"the timestep embedding decides whether DT holds here ({', '.join(deciding)})"
-            if deciding
-            else "no option of the embedding changes whether DT holds"
-        )
+        # Short of deciding: an option under which DT no longer falls on any seed where it falls
+        # on every seed with N(0, 1), by a significant margin (a return moved, not a rescue).
+        lifted = []
+        if b_state == "falls":
+            for init, g in present:
+                seeds = _seed_dict(g)
+                test = welch(list(seeds.values()), list(_seed_dict(b).values()))
+                rises = test.significant and test.mean_a > test.mean_b
+                if rises and count_below(list(seeds.values()), FAILS) == 0:
+                    lifted.append(
+                        f"with {init} it no longer falls on any seed, "
+                        f"{seed_text(seeds)}, {test.text()}"
+                    )
+        if deciding:
+            verdict = (
+                f"the timestep embedding decides whether DT holds here ({', '.join(deciding)})"
+            )
+        elif lifted:
+            verdict = "no option makes DT hold, but " + "; ".join(lifted)
+        else:
+            verdict = "no option of the embedding changes whether DT holds"
         out.append(
             f"DT's timestep embedding at σ = {sigma:g} V: " + ", ".join(parts) + f": {verdict}."
         )

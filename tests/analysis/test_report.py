@@ -426,6 +426,25 @@ def test_the_conclusion_weighs_the_cap_and_the_timestep_embedding(tmp_path, smal
     assert "The timestep-embedding cells are incomplete (`clean`: timestep 0.02)." in conclusion
 
 
+def test_an_option_that_lifts_dt_off_the_floor_is_said_even_where_it_does_not_hold(tmp_path):
+    # DT with N(0, 1) falls on every seed (0.9, 1.1, 0.7); with 0.02 it returns 4.2 and 4.4:
+    # short of holding (5.5), off the fall (3.0) on every seed, significantly higher. The
+    # conclusion must not call that "no change".
+    means = [
+        ("clean.dt.release.s0", 0.5),
+        ("clean.dt-timestep_init=0.02.paper.s0", 4.2),
+        ("clean.dt-timestep_init=0.02.paper.s1", 4.4),
+        ("clean.dt-timestep_init=none.paper.s0", 1.0),
+    ]
+    text, _ = make_report(tmp_path, extra=TIMESTEP_AND_RELEASE, extra_means=means)
+    conclusion = text.split("## Conclusion", 1)[1]
+    line = next(x for x in conclusion.splitlines() if "DT's timestep embedding at σ = 0 V" in x)
+    assert "no option of the embedding changes whether DT holds" not in line
+    assert "no option makes DT hold, but with 0.02 it no longer falls on any seed" in line
+    assert "neither holds nor falls on 2 of 2 seeds (4.200, 4.400), Welch p = " in line
+    assert "none" not in line.split("but", 1)[1]  # none (1.0, one seed) lifts nothing
+
+
 MID = """
 [datasets.mid]
 id = "ctrlbox/stabilize/mid-v0"
