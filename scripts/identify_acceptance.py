@@ -120,8 +120,11 @@ def coverage(name: str, seeds: int, workers: int) -> None:
             return json.loads(done.read_text())
         log = f"seed{seed}.rrd"
         ctrlbox(*PRBS, *NOISY, "--seed", str(seed), "--record", log, cwd=folder)
-        fit = ctrlbox("identify", log, "--out", f"seed{seed}.toml", *RIGS[name][1], cwd=folder)
-        rows = z_scores(fit, true)
+        try:
+            fit = ctrlbox("identify", log, "--out", f"seed{seed}.toml", *RIGS[name][1], cwd=folder)
+            rows = z_scores(fit, true)
+        except SystemExit as exc:  # a fit that did not converge: counted, not scored
+            rows = {"failed": str(exc).strip().splitlines()[-1]}
         tmp = done.with_suffix(".part")
         tmp.write_text(json.dumps(rows) + "\n")
         tmp.replace(done)
@@ -129,14 +132,20 @@ def coverage(name: str, seeds: int, workers: int) -> None:
         return rows
 
     with ThreadPoolExecutor(workers) as pool:
-        runs = []
+        runs, failed = [], []
         for seed, rows in zip(range(1, seeds + 1), pool.map(one, range(1, seeds + 1)), strict=True):
+            if "failed" in rows:
+                failed.append(seed)
+                print(f"seed {seed}: the fit failed ({rows['failed']})", flush=True)
+                continue
             runs.append(rows)
             zs = " ".join(f"{p} {r['z'] if r['z'] is not None else math.nan:+.2f}"
                           for p, r in rows.items())  # fmt: skip
             print(f"seed {seed}: {zs}", flush=True)
+    drawn, seeds = seeds, len(runs)  # excitations, and the fits among them that converged
+    lost = f"; the fit failed on seed(s) {', '.join(map(str, failed))}" if failed else ""
     lines = [
-        f"\n## {name}: {seeds} noisy excitations (sensor noise 0.5 counts, seeds 1-{seeds})",
+        f"\n## {name}: {seeds} noisy excitations (sensor noise 0.5 counts, seeds 1-{drawn}{lost})",
         "| parameter | truth | covered | z mean | z std | max abs z |",
         "|---|---|---|---|---|---|",
     ]
@@ -155,7 +164,8 @@ def coverage(name: str, seeds: int, workers: int) -> None:
                  f"({total / (seeds * len(summary)):.1%}; 95 % expected)")  # fmt: skip
     print("\n".join(lines))
     out = folder / "coverage.json"
-    out.write_text(json.dumps({"rig": name, "seeds": seeds, "parameters": summary}, indent=1))
+    result = {"rig": name, "seeds": seeds, "failed_seeds": failed, "parameters": summary}
+    out.write_text(json.dumps(result, indent=1))
 
 
 def main() -> None:
