@@ -238,10 +238,10 @@ class MPCController(ControllerBase):
             qp_opts["proxqp"] = {"max_iter": o.qp_iter, "eps_abs": QP_TOL}
         self.qp = ca.conic("mpc_qp", o.qp, {"h": H.sparsity(), "a": Ag.sparsity()}, qp_opts)
         # A tick on a shifted plan (not a cold start) solves a QP near the last one, whose
-        # duals are small: HPIPM's first barrier value (mu0, 10 by default here) is far above
-        # them and costs it two iterations; 1 takes 4-5 a tick instead of 6 (swing-up and
-        # stabilize, N = 50), the same steps. A cold start keeps the default (with 1 it fell
-        # back 83 times at a handover's capture instead of 4).
+        # duals are small: HPIPM's first barrier value (mu0; its default takes the iterations
+        # that 10 takes, 100 one more) is far above them and costs it a step or two; 1 takes
+        # 4-5 a tick instead of 6 (swing-up and stabilize, N = 50), the same steps. A cold
+        # start keeps the default (with 1 it fell back 83 times at a handover's capture, not 4).
         self.qp_warm = self.qp
         if o.qp == "hpipm":
             warm = {**qp_opts, "hpipm": {**qp_opts["hpipm"], "mu0": HPIPM_MU0}}
