@@ -153,10 +153,14 @@ def identify(
         except ValueError as exc:
             fail(str(exc))
         if not result.success:
+            # Short of the budget the solvers stopped where they could not improve: more
+            # iterations would not help (measured: one of 60 noisy excitations of the coverage
+            # study, the same at --max-iter 400).
+            more = "give it more (--max-iter), " if result.iterations >= max_iter else ""
             fail(
-                f"the fit did not converge in {result.iterations} iterations: nothing "
-                "written; give it more (--max-iter), a log with more excitation, or fix "
-                "fields you measured (--fix NAME=VALUE)",
+                f"the fit did not converge ({result.iterations} of {max_iter} iterations): "
+                f"nothing written; {more}try a log with more excitation, a --base preset "
+                "nearer the rig, or fix fields you measured (--fix NAME=VALUE)",
                 code=1,
             )
         model = result.params
