@@ -86,9 +86,10 @@ acceptance-learned: $(STAMP)
 acceptance-identify: $(STAMP)
 	$(VENV)/bin/python scripts/identify_acceptance.py
 
-# How often identify's 95 % intervals cover the truth: 20 noisy excitations of one rig (~15 min).
+# How often identify's 95 % intervals cover the truth: 60 noisy excitations of one rig, as
+# docs/results/identify-coverage-weak-motor.json (about an hour on two cores; resumable).
 identify-coverage: $(STAMP)
-	$(VENV)/bin/python scripts/identify_acceptance.py --coverage 20 --rig $(or $(RIG),weak-motor)
+	$(VENV)/bin/python scripts/identify_acceptance.py --coverage 60 --rig $(or $(RIG),weak-motor)
 
 # The reference firmware and its simulated bench (hw/firmware). Its Debian tools are installed
 # when missing and possible (as root, as CI runs); where they cannot be had, the MCU tests skip

@@ -190,11 +190,13 @@ def _timestep_statements(inp: Inputs) -> tuple[list[str], list[str]]:
         # on every seed with N(0, 1), by a significant margin (a return moved, not a rescue).
         lifted = []
         if b_state == "falls":
+            b_values = list(_seed_dict(b).values())
             for init, g in present:
                 seeds = _seed_dict(g)
-                test = welch(list(seeds.values()), list(_seed_dict(b).values()))
+                values = list(seeds.values())
+                test = welch(values, b_values)
                 rises = test.significant and test.mean_a > test.mean_b
-                if rises and count_below(list(seeds.values()), FAILS) == 0:
+                if rises and count_below(values, FAILS) == 0:
                     lifted.append(
                         f"with {init} it no longer falls on any seed, "
                         f"{seed_text(seeds)}, {test.text()}"

@@ -31,9 +31,10 @@ approximation of a constrained least-squares problem), ``σ²`` the residuals' v
 relative units (each divided by its estimate, or by a floor for a friction near 0) gives the
 condition number and the least-excited direction. The intervals assume white measurement
 noise; the residuals' lag-1 autocorrelation (``Fit.lag1``) says whether they are: on the
-simulated encoders (noise and quantization) it is within ±0.03 and the intervals cover the
-truth as often as they claim (``make identify-coverage``); above :data:`CORRELATED` (a model
-error, a delay not given) ``identify`` warns that they are too narrow.
+simulated encoders (noise and quantization) it is within ±0.03, and 93 % of the intervals
+cover the truth (``make identify-coverage``, 59 fits: about 10 % too narrow along the
+least-excited direction); above :data:`CORRELATED` (a model error, a delay not given)
+``identify`` warns that they are too narrow.
 """
 
 from __future__ import annotations
@@ -488,7 +489,7 @@ def fit(
     pred_hat, end_hat = interval.map(M)(X_hat, lay.u, w_hat[:P])
     pred_hat, end_hat = np.asarray(pred_hat), np.asarray(end_hat)
     off_hat = w_hat[P : P + n_off] if offsets else np.zeros(S)
-    fitted, rms, lagged = [], [], [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    fitted, rms, lagged = [], [], [[0.0, 0.0], [0.0, 0.0]]
     for s_index, s in enumerate(segments):
         cols = range(lay.starts[s_index], lay.starts[s_index] + lay.counts[s_index])
         pieces = []
@@ -507,7 +508,7 @@ def fit(
             pair = np.isfinite(d[1:]) & np.isfinite(d[:-1])
             lagged[j][0] += float(np.sum(d[1:][pair] * d[:-1][pair]))
             lagged[j][1] += float(np.nansum(d**2))
-    lag1 = tuple(a / b if b > 0 else 0.0 for a, b, _ in lagged)
+    lag1 = tuple(a / b if b > 0 else 0.0 for a, b in lagged)
 
     identified = base.replace(**{n: float(v) for n, v in zip(free, estimate, strict=True)})
     bound = [n for i, n in enumerate(free) if not lower[i] + 1e-6 < w_hat[i] < upper[i] - 1e-6]
