@@ -95,6 +95,7 @@ def identify(
     from ctrlbox.identify.fit import parse_fix
     from ctrlbox.identify.logs import read_logs
     from ctrlbox.identify.report import (
+        RESTART_NOTE,
         SCORE_HEADER,
         correlated,
         figure_png,
@@ -153,9 +154,8 @@ def identify(
         except ValueError as exc:
             fail(str(exc))
         if not result.success:
-            # Short of the budget the solvers stopped where they could not improve: more
-            # iterations would not help (measured: one of 60 noisy excitations of the coverage
-            # study, the same at --max-iter 400).
+            # Short of the budget the solvers stopped where they could not improve, from the
+            # first guess and from the restart (fit.fit): more iterations would not help.
             more = "give it more (--max-iter), " if result.iterations >= max_iter else ""
             fail(
                 f"the fit did not converge ({result.iterations} of {max_iter} iterations): "
@@ -183,6 +183,8 @@ def identify(
             f"{result.fisher_condition:.3g}; least-excited direction {weakest_direction(result)}",
             highlight=False,
         )
+        if result.restarted:
+            console.print(f"note: {RESTART_NOTE.lstrip('; ')}", highlight=False)
         if correlated(result):
             err_console.print(
                 f"[yellow]warning:[/] the residuals are not white noise (lag-1 autocorrelation "

@@ -8,7 +8,8 @@ and the squared angle errors of every sample are minimized: by ipopt with a Gaus
 (``JᵀJ``), for half the iteration budget at most, then by :func:`_gauss_newton` from where ipopt
 stopped (it confirms a converged fit in a step or two, and finishes one where ipopt cycled, as
 it does on a misspecified model: measured on a wrong ``--fix``; from the first guess alone it
-can stall on a bound). Unlike simulating the whole log
+can stall on a bound). A first start that stalls is restarted once from a fit of the log's
+first quarter (:func:`fit`). Unlike simulating the whole log
 from its start, this stays well posed on unstable (upright) data and on long logs.
 
 What the data can identify
@@ -82,6 +83,10 @@ Z95 = 1.959963984540054  # the normal distribution's two-sided 95 % quantile
 # residuals of N samples scatter by 1/√N (0.014 for 5,000); measured: 0.01-0.03 on the noisy
 # simulated excitations, 0.97 on a log with a two-sample motor delay fitted without --delay.
 CORRELATED = 0.2
+# A start that stalls is restarted from a fit of each segment's first part: this share of it,
+# and at least this many samples (1 s at 250 Hz).
+RESTART_SHARE = 0.25
+RESTART_MIN = 250
 
 
 @dataclass
@@ -100,7 +105,9 @@ class Fit:
     fitted : per segment, the fitted trajectory's angles (N, 2).
     offsets : per segment, the estimated α offset (rad), or None when not estimated.
     at_bound : the estimated fields that ended on a bound (a friction at 0).
-    success, iterations, seconds : the solver's outcome.
+    success, iterations, seconds : the solvers' outcome (over every start).
+    restarted : the first start stalled and the fit was restarted from a fit of the log's first
+        part (:func:`fit`).
     """
 
     params: FurutaParams
@@ -123,6 +130,7 @@ class Fit:
     success: bool = True
     iterations: int = 0
     seconds: float = 0.0
+    restarted: bool = False
 
     @property
     def half_width(self) -> np.ndarray:
@@ -262,6 +270,13 @@ def fit(
 ) -> Fit:
     """Fit the model to ``segments`` (see the module's docstring).
 
+    A first start that stalls short of its budget (both solvers stopped where they could not
+    improve) is restarted once, within the budget left: the first :data:`RESTART_SHARE` of each
+    segment is fitted from ``base``, then the whole log from that fit (``Fit.restarted``).
+    Measured: one of 60 noisy excitations of the coverage study stalled from the ``paper``
+    preset at a cost 4,500 times the converged one, at any budget; its first quarter fitted
+    from the same preset converged, and the whole log from there.
+
     Parameters
     ----------
     base : the first guess and the source of every field not estimated (default: ``paper``).
@@ -276,6 +291,60 @@ def fit(
     ------
     ValueError : a fixed value out of its field's range, or nothing left to estimate.
     """
+    started = time.perf_counter()
+    options = dict(fix=fix, delay=delay, offsets=offsets, node_steps=node_steps)
+    first = _fit(segments, base, max_iter=max_iter, on_iteration=on_iteration, **options)
+    left = int(max_iter) - first.iterations
+    heads = [_head(s, max(RESTART_MIN, math.ceil(RESTART_SHARE * s.samples))) for s in segments]
+    if (
+        first.success
+        or left < 2
+        or all(h.samples == s.samples for h, s in zip(heads, segments, strict=True))
+    ):
+        return first
+
+    def counted(done: int) -> Callable[[int, float], None] | None:  # the bar goes on counting
+        return None if on_iteration is None else (lambda i, cost: on_iteration(done + i, cost))
+
+    try:
+        head = _fit(
+            heads, base, max_iter=left // 2, on_iteration=counted(first.iterations), **options
+        )
+    except ValueError:
+        return first
+    used = first.iterations + head.iterations
+    if not head.success or int(max_iter) - used < 1:
+        return dataclasses.replace(first, iterations=used, seconds=time.perf_counter() - started)
+    again = _fit(
+        segments, head.params, max_iter=int(max_iter) - used, on_iteration=counted(used), **options
+    )
+    return dataclasses.replace(
+        again,
+        iterations=used + again.iterations,
+        seconds=time.perf_counter() - started,
+        restarted=True,
+    )
+
+
+def _head(segment: Segment, samples: int) -> Segment:
+    """The first ``samples`` samples of ``segment`` (all of it when shorter)."""
+    n = min(samples, segment.samples)
+    return dataclasses.replace(
+        segment, theta=segment.theta[:n], alpha=segment.alpha[:n], voltage=segment.voltage[:n]
+    )
+
+
+def _fit(
+    segments: Sequence[Segment],
+    base: FurutaParams | None,
+    fix: dict[str, float] | None,
+    delay: int,
+    offsets: bool,
+    node_steps: int,
+    max_iter: int,
+    on_iteration: Callable[[int, float], None] | None,
+) -> Fit:
+    """One start of :func:`fit` from ``base`` (its parameters are :func:`fit`'s)."""
     started = time.perf_counter()
     base = base or FurutaParams()
     fix = dict(fix or {})

@@ -22,9 +22,14 @@ from typing import Any
 
 import numpy as np
 
-from ctrlbox.identify.fit import CORRELATED, UNITS, Fit
+from ctrlbox.identify.fit import CORRELATED, RESTART_SHARE, UNITS, Fit
 from ctrlbox.identify.validate import Score
 
+# What a restarted fit (Fit.restarted) says, in the summary and in rig-fit.md.
+RESTART_NOTE = (
+    f"; the first start stalled, so the fit was restarted from a fit of the first "
+    f"{RESTART_SHARE:.0%} of each segment"
+)
 POORLY = 0.5  # a relative standard deviation above this: the data do not pin the parameter
 MAX_PLOTTED = 4  # segments drawn in the figure
 
@@ -185,7 +190,8 @@ def report_text(
             f"Fitted to {', '.join(sources)}: {len(fit.segments)} segment(s), "
             f"{sum(s.samples for s in fit.segments)} samples; the fit "
             f"{'converged' if fit.success else 'did NOT converge'} in {fit.iterations} "
-            f"iterations ({fit.seconds:.0f} s). Angle residuals σ = {fit.sigma * 1e3:.3g} mrad, "
+            f"iterations ({fit.seconds:.0f} s{RESTART_NOTE if fit.restarted else ''}). "
+            f"Angle residuals σ = {fit.sigma * 1e3:.3g} mrad, "
             f"lag-1 autocorrelation θ {fit.lag1[0]:.2f}, α {fit.lag1[1]:.2f}"
             + (
                 " (not white noise: the model misses something, and the intervals, which assume "
@@ -264,6 +270,7 @@ def summary(fit: Fit | None, scores: Sequence[tuple[Score, Score]] = ()) -> dict
         data["correlation"] = np.round(fit.correlation, 6).tolist()
         data["converged"] = fit.success
         data["iterations"] = fit.iterations
+        data["restarted"] = fit.restarted
         data["poorly_identified"] = poorly_identified(fit)
         data["at_bound"] = fit.at_bound
     if scores:
