@@ -61,7 +61,7 @@ def ctrlbox(*args: str, cwd: Path) -> dict:
 
 def hw_excite(folder: Path, truth: str) -> Path:
     """Excite the emulated rig (``emulate --params truth``) through --target hw; its .tlog."""
-    link = folder / "rig"
+    link = (folder / "rig").resolve()  # the emulator runs in `folder`: a path from anywhere
     (folder / "hw.tlog").unlink(missing_ok=True)  # one log per run: the hw target keeps old ones
     emulator = subprocess.Popen(
         [str(BIN / "ctrlbox"), "emulate", "--link", str(link), "--params", truth],
@@ -73,7 +73,9 @@ def hw_excite(folder: Path, truth: str) -> Path:
     try:
         ready, _, _ = select.select([emulator.stdout], [], [], 30)
         if not ready or not emulator.stdout.readline().startswith("listening on"):
-            raise SystemExit("the emulator did not start")
+            emulator.terminate()
+            why = emulator.communicate(timeout=10)[1].strip().splitlines()
+            raise SystemExit(f"the emulator did not start: {why[-1] if why else 'no output'}")
         ctrlbox(*PRBS, "--target", "hw", "--port", str(link), "--tlog", "hw.tlog", cwd=folder)
     finally:
         emulator.terminate()
