@@ -207,7 +207,12 @@ class MPCController(ControllerBase):
         H = 2 * ca.mtimes(J.T, J)
         grad = ca.gradient(cost, w)
         Ag = ca.jacobian(g, w)
-        prep = ca.Function("mpc_prep", [w], [H, grad, Ag, g])
+        # The preparation returns every input of the QP, as DMs of the QP's sparsity, but the
+        # first state's bounds, which the feedback sets: each conversion between numpy and
+        # CasADi costs 10-40 µs here, and a step had nine.
+        DM = ca.DM
+        qp_bounds = [DM(self.lbg) - g, DM(self.ubg) - g, DM(self.lbw) - w, DM(self.ubw) - w]
+        prep = ca.Function("mpc_prep", [w], [H, grad, Ag, *qp_bounds])
         if o.codegen:
             from ctrlbox.model.codegen import compile_function
 
@@ -215,7 +220,7 @@ class MPCController(ControllerBase):
                 prep = compile_function(prep)
             except RuntimeError as exc:
                 raise ControllerError(f"mpc codegen: {exc}") from None
-        self.prep = Buffered(prep)
+        self.prep = prep
         qp_opts: dict[str, Any] = {"error_on_fail": False}
         if o.qp == "hpipm":
             qp_opts.update(
@@ -260,11 +265,7 @@ class MPCController(ControllerBase):
                 ca.fmax(lbx - dw, 0), ca.fmax(dw - ubx, 0),
             )
         )  # fmt: skip
-        self.check = Buffered(ca.Function("mpc_check", [dw, Asym, lba, uba, lbx, ubx], [viol]))
-        # The QP is called with arguments, not through a buffer: a buffered HPIPM call returned
-        # its first solution again on later calls here (CasADi 3.8.2).
-        self._qp_sp = (self.qp.sparsity_in("h"), self.qp.sparsity_in("a"))
-        self._qp_args = [np.zeros(self.qp.nnz_in(i)) for i in range(7)]
+        self.check = ca.Function("mpc_check", [dw, Asym, lba, uba, lbx, ubx], [viol])
         assert self.qp.name_in()[:7] == ["h", "g", "a", "lba", "uba", "lbx", "ubx"]
         self._qp_rest = [ca.DM()] * (self.qp.n_in() - 7)  # x0, lam_x0, lam_a0, q, p: unused
 
@@ -431,32 +432,18 @@ class MPCController(ControllerBase):
         Returns the step and whether the QP solver met its tolerance, or None when the step
         is not finite or not feasible for the QP's constraints.
         """
-        prep = self.prep
-        prep.args[0][:] = w
-        prep()  # preparation: the QP at the plan, which the new estimate does not enter
+        # preparation: the QP at the plan, which the new estimate does not enter
+        H, grad, A, lba, uba, lbx, ubx = self.prep.call([ca.DM(w)])
         t1 = time.perf_counter_ns()
-        H, grad, A, gval = prep.res
-        qa = self._qp_args  # h, g, a, lba, uba, lbx, ubx
-        np.subtract(self.lbg, gval, out=qa[3])
-        np.subtract(self.ubg, gval, out=qa[4])
-        np.subtract(self.lbw, w, out=qa[5])
-        np.subtract(self.ubw, w, out=qa[6])
-        qa[5][:NX] = qa[6][:NX] = x - w[:NX]  # feedback: the estimate enters here only
-        sp_h, sp_a = self._qp_sp
-        # (A DM from a list is built in half the time of one from an array here.)
+        first = ca.DM(x - w[:NX])  # feedback: the estimate enters here only
+        lbx[:NX] = first
+        ubx[:NX] = first
         # (A list of inputs is converted faster than a dict: ~0.3 ms a call at N = 50.)
-        sol = qp.call(
-            [ca.DM(sp_h, H.tolist()), grad, ca.DM(sp_a, A.tolist()), *qa[3:], *self._qp_rest]
-        )
-        dw = np.asarray(sol[0]).reshape(-1)
+        sol = qp.call([H, grad, A, lba, uba, lbx, ubx, *self._qp_rest])
         self.feedback_us.append((time.perf_counter_ns() - t1) / 1e3)
-        ck = self.check
-        ck.args[0][:] = dw
-        ck.args[1][:] = A
-        for i in range(2, 6):
-            ck.args[i][:] = qa[i + 1]
-        ck()
-        if not ck.res[0][0] <= FEAS_TOL:  # NaN too
+        dw = np.array(sol[0].nonzeros())
+        viol = float(self.check.call([sol[0], A, lba, uba, lbx, ubx])[0])
+        if not viol <= FEAS_TOL or not np.all(np.isfinite(dw)):  # NaN too
             return None
         return dw, bool(qp.stats().get("success", False))
 

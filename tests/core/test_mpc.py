@@ -96,6 +96,27 @@ def test_command_and_plan_never_exceed_the_voltage_limit(ctx):
         X = ctx.model.step(X, u, DT)
 
 
+def test_the_soft_arm_limit_holds_the_arm_back(ctx):
+    # Upright with the arm flung at 3 rad/s: balancing carries it ~0.5 rad out. With a soft
+    # limit at 0.3 rad the plans trade balance against the excess, and the arm goes less far
+    # (the penalty cannot stop it at 0.3 within 5 V while it balances; 0.42 rad measured);
+    # without the penalty (arm_penalty = 0) it goes as far as the unconstrained law takes it.
+    reach = {}
+    for penalty in (10.0, 0.0):
+        mpc = MPCController(ctx, arm_limit=0.3, arm_penalty=penalty)
+        mpc.reset(1)
+        x = np.array([[0.0, np.pi, 3.0, 0.0]])
+        theta = []
+        for _ in range(500):
+            x = ctx.model.step(x, mpc(x), DT)
+            theta.append(abs(x[0, 0]))
+        reach[penalty] = max(theta)
+        assert abs(x[0, 1] - np.pi) < 0.01 and abs(x[0, 0]) < 0.05  # balanced, arm back home
+        assert mpc.fallbacks == 0
+    assert reach[10.0] < reach[0.0] - 0.05, reach
+    assert reach[0.0] > 0.45  # the test's start does carry the arm past the limit
+
+
 def test_swings_up_from_hanging_and_holds(model):
     # The swing-up task's first start through the loop (the path of `ctrlbox eval`), 4 s of
     # its 6. Measured: 3.51 (upright 0.52 s after the start; 5.51 over the full 6 s, where
