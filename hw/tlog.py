@@ -167,6 +167,7 @@ def read_tlog(path: str | Path, strict: bool = True) -> TlogData:
 
     records: list[tuple[int, Any]] = []  # (host time µs, message)
     problems: list[str] = []
+    foreign: set[int] = set()  # message ids of frames the rig's dialect does not know
     consumed = 0  # bytes of the records returned (timestamp + frame)
     with _mavutil_with_our_dialect() as mavutil:
         # Not mavutil.mavlink_connection(path): for a file it returns a mavmmaplog, whose index
@@ -179,6 +180,9 @@ def read_tlog(path: str | Path, strict: bool = True) -> TlogData:
                     records.append((round(msg._timestamp * 1e6), msg))
                 else:
                     problems.append(f"{msg.get_type()} ({getattr(msg, 'reason', 'unknown id')})")
+                    name = msg.get_type()  # a whole frame of an id the dialect lacks
+                    if name.startswith("UNKNOWN_") and name[8:].isdigit():
+                        foreign.add(int(name[8:]))
             leftover = log.mav.buf_len()  # a frame begun but not finished at the end of file
         finally:
             log.close()
@@ -189,6 +193,17 @@ def read_tlog(path: str | Path, strict: bool = True) -> TlogData:
             if abs(t - median) > MAX_CLOCK_JUMP_US:
                 problems.append(f"{msg.get_type()} at an implausible host time ({t} µs)")
         records = [(t, m) for t, m in records if abs(t - median) <= MAX_CLOCK_JUMP_US]
+    # A log of another MAVLink dialect (an autopilot's): whole frames of ids ours lacks, and
+    # no state of a rig: said so, instead of "damaged" or "not a .tlog".
+    unknown = [q for q in problems if q.endswith("(unknown id)")]
+    stateless = not any(m.get_type() == "FURUTA_STATE" for _, m in records)
+    if foreign and len(unknown) == len(problems) and stateless:
+        ids = ", ".join(map(str, sorted(foreign)[:5])) + (", …" if len(foreign) > 5 else "")
+        raise ValueError(
+            f"{path} is not a ctrlbox rig's log: {len(unknown)} of its records are MAVLink "
+            f"messages of another dialect (ids {ids}) and none is a FURUTA_STATE; a rig's "
+            "messages are in hw/PROTOCOL.md"
+        )
     if not records:
         raise ValueError(f"{path} is not a .tlog: no valid MAVLink record in its {size} bytes")
     if problems and strict:

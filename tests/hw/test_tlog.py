@@ -262,6 +262,28 @@ def test_missing_empty_and_foreign_files_are_refused(session, tmp_path) -> None:
         read_tlog(tmp_path / "raw.tlog")
 
 
+def test_a_log_of_another_mavlink_dialect_is_named_as_such(tmp_path) -> None:
+    # An autopilot's log (MAVLink's common dialect: heartbeats and attitudes, written as a
+    # .tlog is, an 8-byte host time before each frame): not "damaged", not a ctrlbox rig's.
+    import struct
+
+    from pymavlink.dialects.v20 import common
+
+    mav = common.MAVLink(None)
+    out = bytearray()
+    for i in range(20):
+        for msg in (
+            common.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3),
+            common.MAVLink_attitude_message(i, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0),
+        ):
+            out += struct.pack(">Q", 1_700_000_000_000_000 + 4000 * i) + msg.pack(mav)
+    (tmp_path / "autopilot.tlog").write_bytes(bytes(out))
+    with pytest.raises(
+        ValueError, match=r"not a ctrlbox rig's log: 20 of its records .*\(ids 30\)"
+    ):
+        read_tlog(tmp_path / "autopilot.tlog")
+
+
 # --------------------------------------------------------------------- replay
 def test_replay_tlog_opens_a_readable_recording(session, monkeypatch) -> None:
     opened = {}
