@@ -168,6 +168,7 @@ def read_tlog(path: str | Path, strict: bool = True) -> TlogData:
     records: list[tuple[int, Any]] = []  # (host time µs, message)
     problems: list[str] = []
     foreign: set[int] = set()  # message ids of frames the rig's dialect does not know
+    foreign_frames = 0
     consumed = 0  # bytes of the records returned (timestamp + frame)
     with _mavutil_with_our_dialect() as mavutil:
         # Not mavutil.mavlink_connection(path): for a file it returns a mavmmaplog, whose index
@@ -179,10 +180,11 @@ def read_tlog(path: str | Path, strict: bool = True) -> TlogData:
                 if msg.get_msgId() in known:  # BAD_DATA is -1; an unknown id has no CRC check
                     records.append((round(msg._timestamp * 1e6), msg))
                 else:
-                    problems.append(f"{msg.get_type()} ({getattr(msg, 'reason', 'unknown id')})")
-                    name = msg.get_type()  # a whole frame of an id the dialect lacks
-                    if name.startswith("UNKNOWN_") and name[8:].isdigit():
-                        foreign.add(int(name[8:]))
+                    name = msg.get_type()
+                    problems.append(f"{name} ({getattr(msg, 'reason', 'unknown id')})")
+                    if name.startswith("UNKNOWN_") and name[8:].isdigit():  # a whole frame
+                        foreign.add(int(name[8:]))  # of an id the dialect lacks
+                        foreign_frames += 1
             leftover = log.mav.buf_len()  # a frame begun but not finished at the end of file
         finally:
             log.close()
@@ -195,12 +197,11 @@ def read_tlog(path: str | Path, strict: bool = True) -> TlogData:
         records = [(t, m) for t, m in records if abs(t - median) <= MAX_CLOCK_JUMP_US]
     # A log of another MAVLink dialect (an autopilot's): whole frames of ids ours lacks, and
     # no state of a rig: said so, instead of "damaged" or "not a .tlog".
-    unknown = [q for q in problems if q.endswith("(unknown id)")]
     stateless = not any(m.get_type() == "FURUTA_STATE" for _, m in records)
-    if foreign and len(unknown) == len(problems) and stateless:
+    if foreign and foreign_frames == len(problems) and stateless:
         ids = ", ".join(map(str, sorted(foreign)[:5])) + (", …" if len(foreign) > 5 else "")
         raise ValueError(
-            f"{path} is not a ctrlbox rig's log: {len(unknown)} of its records are MAVLink "
+            f"{path} is not a ctrlbox rig's log: {foreign_frames} of its records are MAVLink "
             f"messages of another dialect (ids {ids}) and none is a FURUTA_STATE; a rig's "
             "messages are in hw/PROTOCOL.md"
         )

@@ -184,7 +184,7 @@ def identify(
             highlight=False,
         )
         if result.restarted:
-            console.print(f"note: {RESTART_NOTE.lstrip('; ')}", highlight=False)
+            console.print(f"note: {RESTART_NOTE}", highlight=False)
         if correlated(result):
             err_console.print(
                 f"[yellow]warning:[/] the residuals are not white noise (lag-1 autocorrelation "

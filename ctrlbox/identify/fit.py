@@ -295,13 +295,11 @@ def fit(
     options = dict(fix=fix, delay=delay, offsets=offsets, node_steps=node_steps)
     first = _fit(segments, base, max_iter=max_iter, on_iteration=on_iteration, **options)
     left = int(max_iter) - first.iterations
-    heads = [_head(s, max(RESTART_MIN, math.ceil(RESTART_SHARE * s.samples))) for s in segments]
-    if (
-        first.success
-        or left < 2
-        or all(h.samples == s.samples for h, s in zip(heads, segments, strict=True))
-    ):
+    if first.success or left < 2:
         return first
+    heads = [_head(s, max(RESTART_MIN, math.ceil(RESTART_SHARE * s.samples))) for s in segments]
+    if all(h.samples == s.samples for h, s in zip(heads, segments, strict=True)):
+        return first  # too short to cut: the first part would be the whole log
 
     def counted(done: int) -> Callable[[int, float], None] | None:  # the bar goes on counting
         return None if on_iteration is None else (lambda i, cost: on_iteration(done + i, cost))

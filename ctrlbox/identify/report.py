@@ -27,7 +27,7 @@ from ctrlbox.identify.validate import Score
 
 # What a restarted fit (Fit.restarted) says, in the summary and in rig-fit.md.
 RESTART_NOTE = (
-    f"; the first start stalled, so the fit was restarted from a fit of the first "
+    f"the first start stalled, so the fit was restarted from a fit of the first "
     f"{RESTART_SHARE:.0%} of each segment"
 )
 POORLY = 0.5  # a relative standard deviation above this: the data do not pin the parameter
@@ -190,7 +190,7 @@ def report_text(
             f"Fitted to {', '.join(sources)}: {len(fit.segments)} segment(s), "
             f"{sum(s.samples for s in fit.segments)} samples; the fit "
             f"{'converged' if fit.success else 'did NOT converge'} in {fit.iterations} "
-            f"iterations ({fit.seconds:.0f} s{RESTART_NOTE if fit.restarted else ''}). "
+            f"iterations ({fit.seconds:.0f} s{'; ' + RESTART_NOTE if fit.restarted else ''}). "
             f"Angle residuals σ = {fit.sigma * 1e3:.3g} mrad, "
             f"lag-1 autocorrelation θ {fit.lag1[0]:.2f}, α {fit.lag1[1]:.2f}"
             + (
