@@ -43,7 +43,13 @@ from ctrlbox.model.furuta import Buffered, furuta_xdot, rk4
 # hpipm exploits the stage structure of the problem (a Riccati recursion); the others see a
 # sparse QP. (fatrop's conic interface stops on an internal assertion in CasADi 3.8 here.)
 QP_SOLVERS = ("hpipm", "osqp", "qrqp", "proxqp")
-NX, NU = 4, 2  # per stage: the state, and (voltage, arm-limit slack)
+# Per stage: the state, and (voltage, arm-limit slack). The slack costs HPIPM about half its
+# time (it is the stage's only general constraint): with the excess as a hinge in the cost
+# instead (NU = 1, no general constraint) HPIPM took 2 iterations a tick, not 4-5, but the
+# Gauss-Newton step does not see a limit the arm has not reached yet: iterated from
+# (0.3, π − 0.3, 1, −2) RTI settled on a plan of cost 1,862 where ipopt's has 819, the arm
+# went past the soft limit, and a swing-up fell back once (tests/core/test_mpc.py).
+NX, NU = 4, 2
 # An episode starting within HANGING = (rad, rad/s) of hanging at rest starts from the
 # controller's swing-up plan (solved once, COLD_MAX_ITER ipopt iterations at most).
 HANGING = (0.2, 1.0)
