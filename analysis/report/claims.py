@@ -571,10 +571,25 @@ def _rests(dataset: str, model: str, seeds: dict[int, float]) -> str:
     return f"`{dataset}` {MODEL_NAMES[model]} ×{len(seeds)}"
 
 
+def _ppo_stabilize(inp: Inputs) -> list[str]:
+    """The noise-free stabilization datasets of the paper's expert table from PPO, the paper's
+    own behaviour policy (the noise sweep's data come from the LQR)."""
+    exp = inp.experiment
+    return [
+        key
+        for key, spec in exp.datasets.items()
+        if spec.task == "stabilize"
+        and spec.behavior == "ppo"
+        and not spec.options.get("action_noise")
+        and any(c.dataset == key and c.table == "expert" for c in exp.cells)
+    ]
+
+
 def claim_dt_fails(inp: Inputs) -> tuple[str, str]:
     """DT falls on every seed of the noise-free stabilization data: reproduced; conditional where
-    it holds on every seed of other (noisier) data, or where no seed holds but not all fall; not
-    reproduced where a seed holds."""
+    it holds on every seed of other (noisier) data, where it does not fall on every seed of the
+    PPO expert's data (the paper's behaviour policy), or where no seed holds but not all fall;
+    not reproduced where a seed of the noise-free LQR data holds."""
     sigmas, _, _, by_sigma = noise_data(inp)
     if 0.0 not in by_sigma:
         return NOT_MEASURED, "no noise-free stabilization data"
@@ -590,11 +605,18 @@ def claim_dt_fails(inp: Inputs) -> tuple[str, str]:
             rests.append(_rests(by_sigma[s], "dt", v))
             if seed_state(v) == "holds":
                 holds_elsewhere.append(f"{s:g}")
+    ppo_texts, ppo_fall = [], True
+    for key in _ppo_stabilize(inp):
+        v = _seeds(groups.get((key, "dt", (), "paper")))
+        if v:
+            rests.append(_rests(key, "dt", v))
+            ppo_texts.append(f"DT {seed_text(v)} on the PPO expert's data (`{key}`)")
+            ppo_fall &= seed_state(v) == "falls"
     state = seed_state(dt0)
-    text = f"DT {seed_text(dt0)} on the noise-free data"
+    text = "; ".join([f"DT {seed_text(dt0)} on the LQR's noise-free data", *ppo_texts])
     if count_at_least(list(dt0.values()), HOLDS):
         return NOT_REPRODUCED, f"{text}; " + ", ".join(rests)
-    if state == "falls" and not holds_elsewhere:
+    if state == "falls" and not holds_elsewhere and ppo_fall:
         return REPRODUCED, f"{text}; " + ", ".join(rests)
     cond = [text]
     if holds_elsewhere:

@@ -124,11 +124,19 @@ def write_result(folder: Path, exp, cell_id: str, mean: float, commit="abc123", 
     (folder / f"{cell_id}.json").write_text(json.dumps(result))
 
 
-def make(tmp_path, cells=None, extra_cells=(), budget_paper=(), dirty=(), allow_dirty=()):
+def make(
+    tmp_path,
+    cells=None,
+    extra_cells=(),
+    budget_paper=(),
+    dirty=(),
+    allow_dirty=(),
+    experiment=EXPERIMENT,
+):
     """Write the cells (group id -> per-seed means), build the report; its text and Inputs."""
     from ctrlbox.analysis.report.build import build_report, read_inputs
 
-    (tmp_path / "exp.toml").write_text(EXPERIMENT)
+    (tmp_path / "exp.toml").write_text(experiment)
     exp = load_experiment(tmp_path / "exp.toml")
     results = tmp_path / "results"
     groups = dict(BASE if cells is None else cells)
@@ -278,6 +286,42 @@ def test_environments_without_cells_are_not_measured_in_the_answer_and_the_claim
     assert "**reproduced only under stated conditions**" in fails
     assert "DT holds on every seed at σ = 0.5 V" in fails
     assert "**not measured**" in line_of(claims, "dlstm-faster")  # no latency file
+
+
+PPO_DATA = """
+[datasets.ppo]
+id = "ctrlbox/stabilize/ppo-v0"
+task = "stabilize"
+behavior = "ppo"
+
+[[grid]]
+table = "expert"
+dataset = "ppo"
+models = ["dt"]
+seeds = [0, 1, 2]
+"""
+
+
+@pytest.mark.parametrize(
+    ("ppo_dt", "verdict", "said"),
+    [
+        ((5.9, 5.95, 5.97), "reproduced only under stated conditions", "holds on 3 of 3 seeds"),
+        ((0.8, 1.0, 0.9), "reproduced", "falls on 3 of 3 seeds"),
+    ],
+)
+def test_dt_fails_reads_the_ppo_experts_data(tmp_path, ppo_dt, verdict, said):
+    # DT falls on every seed of the LQR's noise-free data; no noisy data in this grid. On the
+    # data of the paper's own behaviour policy (PPO) a holding DT makes the claim conditional,
+    # a falling one leaves it reproduced.
+    cells = {k: v for k, v in BASE.items() if k.startswith("clean.")}
+    text, _ = make(tmp_path, cells={**cells, "ppo.dt.paper": ppo_dt}, experiment=(
+        EXPERIMENT.split("[[grid]]\ntable = \"noise\"")[0] + PPO_DATA
+    ))  # fmt: skip
+    fails = line_of(section(text, "The paper's claims"), "dt-fails-stabilize")
+    assert f"**{verdict}**" in fails
+    assert "DT falls on 3 of 3 seeds" in fails and "on the LQR's noise-free data" in fails
+    assert f"DT {said}" in fails and "on the PPO expert's data (`ppo`)" in fails
+    assert "`ppo` DT ×3" in fails
 
 
 def test_the_data_and_the_budget_questions(tmp_path):
