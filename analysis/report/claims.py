@@ -80,6 +80,9 @@ class EnvAnswer:
     not_separated: list[str] = field(default_factory=list)
     explained: dict[str, str] = field(default_factory=dict)  # data -> DT option that closes it
     still_falls: dict[str, str] = field(default_factory=dict)  # data -> option that does not
+    # data -> option measured there but not decided: not separated from DLSTM, not holding on
+    # every seed (too few seeds, or seeds between the thresholds)
+    undecided: dict[str, str] = field(default_factory=dict)
     timestep_measured: bool = False
 
 
@@ -195,6 +198,9 @@ def stabilization_answer(inp: Inputs) -> EnvAnswer:
                 ans.still_falls.setdefault(label, str(init))
                 text += "; DLSTM stays ahead of it"
             else:
+                ans.undecided[label] = " or ".join(
+                    filter(None, (ans.undecided.get(label), str(init)))
+                )
                 text += "; not separated from DLSTM (too few seeds or no significant gap)"
         ts_parts.append(text)
     # the answer to the transformer question
@@ -220,12 +226,15 @@ def stabilization_answer(inp: Inputs) -> EnvAnswer:
                 "The transformer is not crucial here, and where the two differ it is the weaker "
                 "sequence model: DLSTM is ahead at " + ", ".join(gap) + ", DT nowhere"
             )
-            unexplained = [s for s in gap if s not in ans.still_falls]
+            unexplained = [s for s in gap if s not in ans.still_falls and s not in ans.undecided]
             if ans.explained:
                 text += (
                     "; at " + ", ".join(ans.explained) + " the gap is DT's timestep embedding "
                     "instead (a timestep option of DT holds there)"
                 )
+            open_gap = [s for s in gap if s in ans.undecided and s not in ans.still_falls]
+            if open_gap:
+                text += "; at " + ", ".join(open_gap) + _undecided_text(ans, open_gap)
             if unexplained:
                 text += (
                     "; whether DT's timestep embedding accounts for the gap is not measured at "
@@ -306,6 +315,12 @@ def stabilization_answer(inp: Inputs) -> EnvAnswer:
             )
             moved.append(f"{s} dropped ({why})")
         moved += [f"{s} added" for s in added]
+        moved += [
+            f"{s} no longer decided (DT with timestep {ans.undecided[s]} is not separated from "
+            "DLSTM there)"
+            for s in old_labels
+            if s in new and s in ans.undecided and s not in ans.still_falls
+        ]
         ans.sentences.append(
             f"{where}: the earlier rule (means over seeds, cells without model options only) "
             "answered that DLSTM holds where DT falls at "
@@ -492,6 +507,15 @@ def answers(inp: Inputs) -> dict[str, EnvAnswer]:
     }
 
 
+def _undecided_text(ans: EnvAnswer, labels: list[str]) -> str:
+    opts = ", ".join(f"timestep {ans.undecided[s]}" for s in labels)
+    return (
+        f" DT with {opts} is no longer behind DLSTM by the rules but does not hold on every "
+        "seed: whether the transformer or DT's timestep embedding makes the gap there is not "
+        "decided at these seeds"
+    )
+
+
 def overall_answer(inp: Inputs, per_env: dict[str, EnvAnswer]) -> str:
     """One answer from the environments' answers: where DLSTM is ahead, where DT, where neither,
     and which environments are not measured."""
@@ -532,6 +556,16 @@ def overall_answer(inp: Inputs, per_env: dict[str, EnvAnswer]) -> str:
         text = "DT and DLSTM are not separated anywhere measured: the transformer does not matter."
     if explained:
         text += " Where DT's timestep embedding accounts for the gap: " + "; ".join(explained) + "."
+    open_gap = [
+        f"{_env_name(t)} ({', '.join(s for s in a.undecided if s in a.dlstm_ahead)})"
+        for t, a in per_env.items()
+        if any(s in a.dlstm_ahead and s not in a.still_falls for s in a.undecided)
+    ]
+    if open_gap:
+        text += (
+            " Not decided, where DT without its original timestep embedding is no longer behind "
+            "DLSTM but does not hold on every seed: " + "; ".join(open_gap) + "."
+        )
     apart = [
         f"{_env_name(t)} ({', '.join(a.not_separated)})"
         for t, a in per_env.items()
@@ -829,15 +863,24 @@ def claim_framework(inp: Inputs, stab: EnvAnswer) -> tuple[str, str]:
     reproduced where it holds (the timestep embedding does)."""
     if not stab.dlstm_ahead:
         return NOT_MEASURED, "DLSTM is ahead of DT nowhere on stabilization"
+    undecided = [
+        f"{s}: DT with timestep {o} not separated from DLSTM, not holding on every seed"
+        for s, o in stab.undecided.items()
+        if s in stab.dlstm_ahead
+    ]
     if not stab.explained and not stab.still_falls:
-        return NOT_MEASURED, (
-            "no DT timestep-option result, with the seeds a test needs, where DLSTM is ahead "
-            "of DT (" + ", ".join(stab.dlstm_ahead) + ")"
+        return NOT_MEASURED, "; ".join(
+            [
+                "no DT timestep-option result, with the seeds a test needs, that decides where "
+                "DLSTM is ahead of DT (" + ", ".join(stab.dlstm_ahead) + ")",
+                *undecided,
+            ]
         )
     parts = [f"{s}: DT with timestep {o} holds" for s, o in stab.explained.items()]
     parts += [
         f"{s}: DLSTM stays ahead of DT with timestep {o}" for s, o in stab.still_falls.items()
     ]
+    parts += undecided
     detail = "; ".join(parts)
     if not stab.explained:
         return REPRODUCED, detail

@@ -246,6 +246,36 @@ def test_a_holding_timestep_free_dt_changes_the_answer_and_a_falling_one_keeps_i
     assert ("**not reproduced**" if changes else "**reproduced**") in claim
 
 
+def test_a_timestep_free_dt_between_the_thresholds_is_called_undecided_not_unmeasured(tmp_path):
+    # DLSTM holds and DT falls on the clean data (σ = 0); DT without its timestep embedding holds
+    # on two seeds of three and is not separated from DLSTM: measured, but not decided.
+    text, _ = make(
+        tmp_path, extra_cells=[("clean.dt-timestep_init=none.paper", (5.530, 4.382, 5.685))]
+    )
+    answer = section(text, "Answer")
+    stab = line_of(answer, "Furuta stabilization", "does the transformer matter?")
+    assert "σ = 0 V: DLSTM ahead" in stab
+    assert "not measured at σ = 0 V" not in stab
+    assert (
+        "at σ = 0 V DT with timestep none is no longer behind DLSTM by the rules but does not "
+        "hold on every seed: whether the transformer or DT's timestep embedding makes the gap "
+        "there is not decided at these seeds" in stab
+    )
+    assert "DT's failure is its timestep embedding" not in stab
+    overall = line_of(answer, "**Overall")
+    assert (
+        "Not decided, where DT without its original timestep embedding is no longer behind "
+        "DLSTM but does not hold on every seed: Furuta stabilization (σ = 0 V)." in overall
+    )
+    earlier = line_of(answer, "the earlier rule")
+    assert "σ = 0 V no longer decided (DT with timestep none is not separated from DLSTM" in (
+        earlier
+    )
+    claim = line_of(section(text, "The paper's claims"), "framework-not-transformer")
+    assert "**not measured**" in claim
+    assert "σ = 0 V: DT with timestep none not separated from DLSTM, not holding on every" in claim
+
+
 def test_one_seed_of_a_falling_timestep_option_decides_no_claim(tmp_path):
     """A timestep option with a single seed (no test against DLSTM's three) is reported, but the
     claim that the sequence model explains the gap stays not measured."""
