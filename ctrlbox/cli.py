@@ -217,7 +217,8 @@ def run(
         # do): its fields are flags of this command (--port, --sensor-model) and KEY=VALUE pairs
         # of --target-option; the core knows none of them. Checked now, before any work.
         target_record = getattr(tgt_cls, "Options", None)
-        flags = parse_flags(extra, target_record, f"target {target!r}")
+        command = ctx.command_path if ctx is not None else "ctrlbox run"
+        flags = parse_flags(extra, target_record, f"target {target!r}", command)
         target_options: dict = {**flags, **parse_kv(target_option, "--target-option")}
 
         def label(key: str) -> str:
@@ -373,8 +374,14 @@ def _warn_stabilizer_start(task: str, starter: str) -> None:
         )
 
 
-@app.command("eval")
+@app.command(
+    "eval",
+    context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
+    epilog="The simulated target's options are flags of eval too, e.g. --sensor-model "
+    "--sensor-noise 0.5 (the encoders and the Kalman filter): `ctrlbox controllers` lists them.",
+)
 def evaluate(
+    ctx: typer.Context,
     controller: ControllerName,
     checkpoint: Annotated[
         Path | None, typer.Option(help="Checkpoint folder of a learned controller.")
@@ -403,7 +410,7 @@ def evaluate(
     Example: ctrlbox eval --controller dlstm --checkpoint runs/dlstm --task stabilize --json
     """
     run(
-        None,  # no extra arguments: eval's target is the task's simulated one, without options
+        ctx,  # its extra arguments: the flags of the task's simulated target (--sensor-model)
         controller=controller,
         task=task,
         handover=handover,

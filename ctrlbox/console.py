@@ -80,7 +80,9 @@ def flag_names(record: type) -> list[str]:
     return ["--" + f.name.replace("_", "-") for f in dataclasses.fields(record)]
 
 
-def parse_flags(args: list[str], record: type | None, owner: str) -> dict[str, str]:
+def parse_flags(
+    args: list[str], record: type | None, owner: str, command: str = "ctrlbox run"
+) -> dict[str, str]:
     """The flags in ``args`` that set fields of ``record`` (``--name VALUE``, ``--name=VALUE``; a
     boolean field also ``--name`` and ``--no-name``) as ``{field: text}``, for
     :func:`ctrlbox.values.parse`. Anything else fails in one line that lists the valid flags."""
@@ -100,7 +102,7 @@ def parse_flags(args: list[str], record: type | None, owner: str) -> dict[str, s
         if key not in fields:
             fail(
                 f"no such option {name!r}: not an option of {owner} (its options: {valid}) nor "
-                "of the command (see 'ctrlbox run --help')"
+                f"of the command (see '{command} --help')"
             )
         is_bool = isinstance(fields[key].default, bool)
         if negated or (is_bool and not sep):

@@ -85,6 +85,29 @@ def test_bad_input_exits_2_with_a_clear_message(args, message):
     assert message in " ".join(p.stderr.split())
 
 
+def test_eval_takes_the_simulated_targets_flags_as_run_does():
+    # eval batches every episode; run with the same batch and the encoders' model is the same
+    # simulation: equal returns, and the sensor model lowers them against the true state's.
+    common = ("-c", "lqr", "--task", "stabilize", "--episodes", "3", "--json")
+    runs = {
+        name: ctrlbox(*args, *common)
+        for name, args in {
+            "eval": ("eval", "--sensor-model", "--sensor-noise", "0.5"),
+            "run": ("run", "--batch-size", "3", "--sensor-model", "--sensor-noise", "0.5"),
+            "true state": ("eval",),
+        }.items()
+    }
+    ret = {}
+    for name, p in runs.items():
+        assert p.returncode == 0, (name, p.stderr)
+        ret[name] = json.loads(p.stdout.strip().splitlines()[-1])["returns"]
+    np.testing.assert_allclose(ret["eval"], ret["run"], rtol=1e-12)
+    assert np.mean(ret["eval"]) < np.mean(ret["true state"])
+    p = ctrlbox("eval", "-c", "lqr", "--task", "stabilize", "--port", "/dev/ttyACM0")
+    assert p.returncode == 2
+    assert "not an option of target 'sim'" in p.stderr and "ctrlbox eval --help'" in p.stderr
+
+
 def test_controllers_lists_the_registry():
     p = ctrlbox("controllers")
     assert p.returncode == 0

@@ -211,7 +211,8 @@ def test_replay_screenshot_renders_the_laid_out_recording_headless(recording, tm
     ("args", "says"),
     [
         (("run", "-c", "lqr", "--bogus"), "no such option '--bogus'"),
-        (("eval", "--bogus"), "No such option: --bogus"),
+        (("eval", "--bogus"), "Missing option '--controller'"),
+        (("eval", "-c", "lqr", "--bogus"), "no such option '--bogus'"),
         (("run", "--episodes", "x"), "Invalid value for '--episodes'"),
         (("grid", "run", "experiments/paper.toml", "--workers", "0"), "'--workers'"),
         (("grid", "run"), "Missing argument 'file'"),
