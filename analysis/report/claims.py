@@ -395,7 +395,15 @@ def _data_sentence(inp, where, sigmas, by_sigma, sweep, groups) -> str:
             if not i or not a:
                 continue
             si, sa = seed_state(i), seed_state(a)
-            if si == "holds" and sa == "holds":
+            clean = sweep.get(0.0, {}).get(m, {})
+            if len(i) < len(a):
+                verdict = f"not decided yet ({len(i)} of {len(a)} seeds)"
+            elif seed_state(clean) == "holds":
+                verdict = (
+                    "not informative: it holds on the noise-free data too, so it needs neither "
+                    "the noise's labels nor its states"
+                )
+            elif si == "holds" and sa == "holds":
                 verdict = "label noise is not needed, the states' spread suffices"
             elif sa == "holds" and si == "falls":
                 verdict = "the noise in the labels itself is what it needs"

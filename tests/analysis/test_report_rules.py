@@ -354,6 +354,44 @@ def test_dt_fails_reads_the_ppo_experts_data(tmp_path, ppo_dt, verdict, said):
     assert "`ppo` DT ×3" in fails
 
 
+INTENDED = """
+[datasets.intended]
+id = "ctrlbox/stabilize/intended-v0"
+task = "stabilize"
+behavior = "lqr"
+options = { action_noise = 0.5, action_labels = "intended" }
+
+[[grid]]
+table = "labels"
+dataset = "intended"
+models = ["dt", "bc"]
+seeds = [0, 1, 2]
+"""
+
+
+def test_the_label_contrast_waits_for_its_seeds_and_skips_models_that_hold_without_noise(
+    tmp_path,
+):
+    # DT falls on the clean data and holds on the noisy; BC holds on both (BASE).
+    cells = {**BASE, "intended.dt.paper": (5.98, 5.97, 5.99), "intended.bc.paper": (5.98,)}
+    text, _ = make(tmp_path, cells=cells, experiment=EXPERIMENT + INTENDED)
+    data = line_of(section(text, "Answer"), "Furuta stabilization", "does the data matter?")
+    assert "DT with intended labels holds on 3 of 3 seeds" in data
+    assert "label noise is not needed, the states' spread suffices" in data
+    assert "BC with intended labels holds on 1 of 1 seeds" in data
+    assert "not decided yet (1 of 3 seeds)" in data
+    cells["intended.bc.paper"] = (5.98, 5.98, 5.97)
+    (tmp_path / "all").mkdir()
+    text, _ = make(tmp_path / "all", cells=cells, experiment=EXPERIMENT + INTENDED)
+    data = line_of(section(text, "Answer"), "Furuta stabilization", "does the data matter?")
+    assert "not informative: it holds on the noise-free data too" not in data  # BC: mixed at 0
+    cells["clean.bc.paper"] = (5.98, 5.98, 5.98)
+    (tmp_path / "holds").mkdir()
+    text, _ = make(tmp_path / "holds", cells=cells, experiment=EXPERIMENT + INTENDED)
+    data = line_of(section(text, "Answer"), "Furuta stabilization", "does the data matter?")
+    assert "not informative: it holds on the noise-free data too" in data
+
+
 def test_the_data_and_the_budget_questions(tmp_path):
     text, _ = make(tmp_path)
     answer = section(text, "Answer")
