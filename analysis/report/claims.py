@@ -85,6 +85,15 @@ class EnvAnswer:
     undecided: dict[str, str] = field(default_factory=dict)
     timestep_measured: bool = False
 
+    def open_gaps(self) -> list[str]:
+        """Where DLSTM is ahead and a timestep option of DT was measured without deciding it:
+        no option holds there (explained) and none stays behind DLSTM (still_falls)."""
+        return [
+            s
+            for s in self.dlstm_ahead
+            if s in self.undecided and s not in self.explained and s not in self.still_falls
+        ]
+
 
 # ---------------------------------------------------------------------- shared questions
 
@@ -232,7 +241,7 @@ def stabilization_answer(inp: Inputs) -> EnvAnswer:
                     "; at " + ", ".join(ans.explained) + " the gap is DT's timestep embedding "
                     "instead (a timestep option of DT holds there)"
                 )
-            open_gap = [s for s in gap if s in ans.undecided and s not in ans.still_falls]
+            open_gap = ans.open_gaps()
             if open_gap:
                 text += "; at " + ", ".join(open_gap) + _undecided_text(ans, open_gap)
             if unexplained:
@@ -319,7 +328,7 @@ def stabilization_answer(inp: Inputs) -> EnvAnswer:
             f"{s} no longer decided (DT with timestep {ans.undecided[s]} is not separated from "
             "DLSTM there)"
             for s in old_labels
-            if s in new and s in ans.undecided and s not in ans.still_falls
+            if s in ans.open_gaps()
         ]
         ans.sentences.append(
             f"{where}: the earlier rule (means over seeds, cells without model options only) "
@@ -565,9 +574,7 @@ def overall_answer(inp: Inputs, per_env: dict[str, EnvAnswer]) -> str:
     if explained:
         text += " Where DT's timestep embedding accounts for the gap: " + "; ".join(explained) + "."
     open_gap = [
-        f"{_env_name(t)} ({', '.join(s for s in a.undecided if s in a.dlstm_ahead)})"
-        for t, a in per_env.items()
-        if any(s in a.dlstm_ahead and s not in a.still_falls for s in a.undecided)
+        f"{_env_name(t)} ({', '.join(a.open_gaps())})" for t, a in per_env.items() if a.open_gaps()
     ]
     if open_gap:
         text += (

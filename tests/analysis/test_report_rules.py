@@ -344,9 +344,8 @@ def test_dt_fails_reads_the_ppo_experts_data(tmp_path, ppo_dt, verdict, said):
     # data of the paper's own behaviour policy (PPO) a holding DT makes the claim conditional,
     # a falling one leaves it reproduced.
     cells = {k: v for k, v in BASE.items() if k.startswith("clean.")}
-    text, _ = make(tmp_path, cells={**cells, "ppo.dt.paper": ppo_dt}, experiment=(
-        EXPERIMENT.split("[[grid]]\ntable = \"noise\"")[0] + PPO_DATA
-    ))  # fmt: skip
+    experiment = EXPERIMENT.split('[[grid]]\ntable = "noise"')[0] + PPO_DATA  # no noisy data
+    text, _ = make(tmp_path, cells={**cells, "ppo.dt.paper": ppo_dt}, experiment=experiment)
     fails = line_of(section(text, "The paper's claims"), "dt-fails-stabilize")
     assert f"**{verdict}**" in fails
     assert "DT falls on 3 of 3 seeds" in fails and "on the LQR's noise-free data" in fails
