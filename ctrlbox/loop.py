@@ -1,4 +1,5 @@
-"""The control loop, the one for every target and task: read → estimate → act → write → record.
+"""The control loop, the one for every target and task: act → step (write, read, estimate) → reward
+and box → record.
 
 The Furuta tasks run on the ``sim`` and ``hw`` targets; the gym tasks on the ``gymnasium`` target
 (:mod:`ctrlbox.targets.gym`), whose environments give the reward and the end of an episode.
@@ -314,6 +315,8 @@ def _run_batch(
     period_ns = round(dt * 1e9)
     pace = cfg.realtime and not target.paced
     next_tick = last_start = clock()
+    x_true = states[:, 0]
+    x_hat = None  # the estimate the next command acts on; None: the target makes it (read)
     t = 0
     try:
         for t in range(horizon):
@@ -323,36 +326,37 @@ def _run_batch(
                 if delay < -period_ns:
                     misses += 1  # started more than a period late
                 next_tick += period_ns
+            # On a paced target the step starts when the last step's sample arrived (the
+            # target's step waited for it and returned then).
             t0 = clock()
-            x_hat = target.read()
-            if target.paced:
-                # read() waited for the device's sample: the step starts when it arrived.
-                t0 = clock()
+            if x_hat is None:
+                x_hat = target.read()
             if t:
                 period[t] = (t0 - last_start) / 1e3
             last_start = t0
-            x_true = target.state().copy()
             u = np.asarray(controller(x_hat, last_reward), dtype=float).reshape(-1)
             t1 = clock()
             u = np.where(active, u, 0.0)
-            u_applied = target.write(u)
             latency[t] = (t1 - t0) / 1e3
             if t1 - t0 > period_ns:
                 misses += 1
-            r = reward(x_true, u, dt)
             estimates[:, t] = x_hat
-            if measured is not None:  # the latest read's, out of the step's timed compute
+            if measured is not None:  # the read's, out of the step's timed compute
                 measured[:, t] = measure()
+            u_applied, x_next, x_hat = target.step(u)
+            # The task once a step: the reward of the state the command was computed for, then
+            # the box on the state it led to.
+            r = reward(x_true, u, dt)
+            done = active & out_of_bounds(x_next)
             actions[:, t] = u
             applied[:, t] = u_applied
             rewards[:, t] = np.where(active, r, 0.0)
             mode = getattr(controller, "mode", None)
             if mode is not None:
                 modes[:, t] = mode
-            x_next = target.state()
             states[:, t + 1] = x_next
+            x_true = x_next
             last_reward = r
-            done = active & out_of_bounds(x_next)
             if done.any():
                 terminated |= done
                 steps[done] = t + 1

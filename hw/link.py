@@ -286,3 +286,71 @@ class Link:
             self.tlog.close()
         with contextlib.suppress(OSError):
             self.stream.close()
+
+
+class DeviceFaultError(Exception):
+    """The device reported a fault (FURUTA_FAULT); the message is its code and text."""
+
+
+class Inbox:
+    """What the host reads from a device over ``link``: its states in the order they arrived,
+    its faults (raised as :class:`DeviceFaultError`), and its word that it fell behind real time
+    (FURUTA_STATUS_BEHIND on its last state or heartbeat: :attr:`behind`).
+
+    :meth:`exchange` is the host's side of one control step on the wire: the step's messages
+    out, then the device's next state in.
+    """
+
+    def __init__(self, link: Link) -> None:
+        self.link = link
+        self.module = link.module
+        self.queue: list[Any] = []  # states read from the link, not taken yet
+        self.behind = False
+        self.behind_states = 0  # states that carried FURUTA_STATUS_BEHIND
+
+    def take(self, messages: list[Any]) -> None:
+        """Queue the states of ``messages`` and note the device's status; a fault raises."""
+        for msg in messages:
+            kind = msg.get_type()
+            if kind == "FURUTA_STATE":
+                self.behind = bool(msg.status & self.module.FURUTA_STATUS_BEHIND)
+                self.behind_states += self.behind
+                self.queue.append(msg)
+            elif kind == "HEARTBEAT" and msg.get_srcSystem() == DEVICE_SYSTEM_ID:
+                self.behind = bool(msg.custom_mode & self.module.FURUTA_STATUS_BEHIND)
+            elif kind == "FURUTA_FAULT":
+                raise DeviceFaultError(f"device fault {msg.code}: {msg.text}")
+
+    def next_state(self, timeout: float) -> Any:
+        """The oldest unread FURUTA_STATE, waiting up to ``timeout`` s; None if none came.
+
+        The link is always read once more at the deadline: a host that was itself stalled past
+        it finds the states that arrived meanwhile, instead of calling the device silent.
+        Raises ConnectionError (link lost) and :class:`DeviceFaultError`.
+        """
+        deadline = time.monotonic() + timeout
+        while True:
+            if self.queue:
+                return self.queue.pop(0)
+            remaining = deadline - time.monotonic()
+            self.take(self.link.poll(max(remaining, 0.0)))
+            if not self.queue and remaining <= 0:
+                return None
+
+    def exchange(self, out: list[Any], timeout: float) -> list[Any]:
+        """Send ``out``, then wait up to ``timeout`` s for the device's next state; return it
+        with the states that queued behind it (oldest first: more than one when the host fell
+        behind), or ``[]`` when none came."""
+        for msg in out:
+            self.link.send(msg)
+        first = self.next_state(timeout)
+        if first is None:
+            return []
+        states, self.queue = [first, *self.queue], []
+        return states
+
+    def drop_unread(self) -> None:
+        """Read what waits on the link and drop its states (faults still raise)."""
+        while messages := self.link.poll(0.0):
+            self.take(messages)
+        self.queue = []

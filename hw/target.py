@@ -4,12 +4,12 @@ Connecting does the handshake (heartbeat → the device's FURUTA_CONFIG). Each e
 zeroing: with ``zero="rest"`` (the default) the host waits until both encoders are still and takes
 that pose as the origin, so the arm must be centred by hand and the pendulum hanging; with
 ``zero="device"`` the device's counts since power-up are used as they are (power up in that pose).
-Then :meth:`HwTarget.read` blocks until the next FURUTA_STATE, so the device's samples pace the
-loop; rates come from the core's Kalman filter, which bridges dropped samples. After a command,
-:meth:`HwTarget.state` waits for the device's next sample (the state the command led to, what the
-loop records after its step) and keeps it for the next :meth:`HwTarget.read`, which then returns
-at once: so a run's recorded states are the device's samples in order, as its ``.tlog`` has them
-(measured angles, the filter's rates), and its estimates are the filter's output.
+Then each :meth:`HwTarget.step` sends the command and waits for the device's next FURUTA_STATE,
+so the device's samples pace the loop; rates come from the core's Kalman filter, which bridges
+dropped samples. The step returns the state the command led to (what the loop records) and the
+filter's estimate of it (what the next command acts on): so a run's recorded states are the
+device's samples in order, as its ``.tlog`` has them (measured angles, the filter's rates), and
+its estimates are the filter's output.
 
 Safety: the command passes the soft arm limit and the voltage clamp; the run stops (TargetError)
 when no state arrives for ``stale_periods`` periods, when |θ| exceeds ``arm_limit``, or when the
@@ -41,10 +41,10 @@ import numpy as np
 
 import ctrlbox.values as values
 from ctrlbox.estimators import KalmanRateEstimator, quantization_std
-from ctrlbox.hw.link import DEVICE_SYSTEM_ID, PROTOCOL_VERSION, Link, heartbeat
+from ctrlbox.hw.link import PROTOCOL_VERSION, DeviceFaultError, Inbox, Link, heartbeat
 from ctrlbox.model import FurutaModel
 from ctrlbox.results import percentiles
-from ctrlbox.targets.base import TargetConfig, TargetError
+from ctrlbox.targets.base import Step, TargetConfig, TargetError
 from ctrlbox.targets.safety import soft_arm_limit
 from ctrlbox.tasks.furuta import from_upright
 
@@ -115,7 +115,6 @@ class HwStats:
     states: int = 0
     missed_states: int = 0  # by FURUTA_STATE.seq
     late_states: int = 0  # states that arrived while an older one was still unread
-    behind_states: int = 0  # states the device flagged FURUTA_STATUS_BEHIND (it fell behind)
     commands: int = 0
     faults: list[str] = field(default_factory=list)
     rtt_us: array = field(default_factory=lambda: array("d"))  # 8 bytes a step, not a float
@@ -153,6 +152,8 @@ class HwTarget:
         except FileExistsError as exc:
             raise ValueError(str(exc)) from exc
         self.module = self.link.module
+        self.inbox = Inbox(self.link)  # the device's states, faults and word on its pace
+        self._rad_per_count = 2 * math.pi / 2048  # until the device's configuration says
         self._command_seq = 0
         self._sent_at: dict[int, int] = {}
         self._offsets = np.zeros(2)
@@ -160,11 +161,7 @@ class HwTarget:
         self._sample = np.zeros((1, 4))  # the last sample's angles, the filter's rates: recorded
         self._u = np.zeros(1)
         self._last_seq: int | None = None
-        self._pending = False  # a state taken (reset, or state() after a command) not read yet
-        self._commanded = False  # a command went out since the last state was taken
-        self._queue: list[Any] = []
         self._last_heartbeat = 0.0
-        self._last_behind = False  # the device's last state or heartbeat said it fell behind
         self._start_region: tuple[str, float] | None = None  # (task, most |α − π| rad)
         self._normal_sched: tuple[int, Any] | None = None  # what stop() puts back
         self.priority = 0  # the SCHED_FIFO priority of the last episode, 0: none
@@ -214,6 +211,7 @@ class HwTarget:
                 f"{rate:g} Hz: set the device rate or the task rate to match"
             )
         self.counts_per_rev = int(cfg.counts_per_rev)
+        self._rad_per_count = 2 * math.pi / self.counts_per_rev
         self.voltage_limit = min(self.voltage_limit, float(cfg.voltage_limit))
         self.watchdog_ms = int(cfg.watchdog_ms)
         asked = self.options.stale_periods
@@ -241,45 +239,15 @@ class HwTarget:
             raise TargetError(f"{exc} ({self.port})") from exc
 
     def _next_state(self, timeout: float) -> Any:
-        """The oldest unread FURUTA_STATE, waiting up to ``timeout`` s; faults raise.
-
-        The link is always read once more at the deadline: a host that was itself stalled past
-        it finds the states that arrived meanwhile, instead of calling the device silent.
-        """
-        deadline = time.monotonic() + timeout
-        while True:
-            if self._queue:
-                return self._queue.pop(0)
-            remaining = deadline - time.monotonic()
-            self._take(self._poll(max(remaining, 0.0)))
-            if not self._queue and remaining <= 0:
-                return None
-
-    def _take(self, messages: list[Any]) -> None:
-        """Queue the states of ``messages``; a fault raises."""
-        for msg in messages:
-            kind = msg.get_type()
-            self._note_behind(msg)
-            if kind == "FURUTA_STATE":
-                self._queue.append(msg)
-            elif kind == "FURUTA_FAULT":
-                text = f"device fault {msg.code}: {msg.text}"
-                self.hw.faults.append(text)
-                raise TargetError(text)
-
-    def _note_behind(self, msg: Any) -> None:
-        """Remember a device's word that it fell behind real time (a state's or heartbeat's
-        FURUTA_STATUS_BEHIND)."""
-        kind = msg.get_type()
-        if kind == "FURUTA_STATE":
-            flags = msg.status
-        elif kind == "HEARTBEAT" and msg.get_srcSystem() == DEVICE_SYSTEM_ID:
-            flags = msg.custom_mode
-        else:
-            return
-        self._last_behind = bool(flags & self.module.FURUTA_STATUS_BEHIND)
-        if self._last_behind and kind == "FURUTA_STATE":
-            self.hw.behind_states += 1
+        """The oldest unread FURUTA_STATE, waiting up to ``timeout`` s (None: none came); a lost
+        link or a device's fault raise TargetError."""
+        try:
+            return self.inbox.next_state(timeout)
+        except ConnectionError as exc:
+            raise TargetError(f"{exc} ({self.port})") from exc
+        except DeviceFaultError as exc:
+            self.hw.faults.append(str(exc))
+            raise TargetError(str(exc)) from exc
 
     def _stale_stop(self, what: str) -> TargetError:
         """The error of a stop for stale states: the motor zeroed first, then why, and the option.
@@ -290,18 +258,19 @@ class HwTarget:
         otherwise the link or the device is taken as lost.
         """
         self.stop()
-        lost, behind = None, self._last_behind
+        lost, behind = None, self.inbox.behind
         deadline = time.monotonic() + STALE_GRACE_S
         while not behind and lost is None:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
             try:
-                for msg in self.link.poll(remaining):
-                    self._note_behind(msg)
-                    behind = behind or self._last_behind
+                self.inbox.take(self.link.poll(remaining))
             except ConnectionError as exc:
                 lost = str(exc)
+            except DeviceFaultError:  # stopping already: the device's word on its pace is sought
+                pass
+            behind = behind or self.inbox.behind
         periods, watchdog = self.stale_periods, getattr(self, "watchdog_ms", None)
         most = stale_limit(1000, self.dt, watchdog) if watchdog else 1000
         limit = f"now {periods} = {periods * self.dt * 1e3:.0f} ms" + (
@@ -322,14 +291,18 @@ class HwTarget:
     def _drop_unread(self) -> None:
         """Read what waits on the link and drop its states (faults still raise): they were sampled
         before the episode starts, and an episode starts on a fresh state."""
-        while messages := self._poll(0.0):
-            self._take(messages)
-        self._queue = []
+        try:
+            self.inbox.drop_unread()
+        except ConnectionError as exc:
+            raise TargetError(f"{exc} ({self.port})") from exc
+        except DeviceFaultError as exc:
+            self.hw.faults.append(str(exc))
+            raise TargetError(str(exc)) from exc
 
     # ------------------------------------------------------------------ episodes
     def _angles(self, msg: Any) -> np.ndarray:
         counts = np.array([msg.theta_counts, msg.alpha_counts], dtype=float)
-        return (counts - self._offsets) * (2 * math.pi / self.counts_per_rev)
+        return (counts - self._offsets) * self._rad_per_count
 
     def _zero_at_rest(self) -> None:
         deadline = time.monotonic() + self.options.rest_timeout
@@ -394,83 +367,75 @@ class HwTarget:
         if msg is None:
             raise self._stale_stop(f"no state from {self.port} at the episode's start")
         self._x = self._estimator.reset(self._angles(msg)[None, :])
-        self._sample = self._recorded(msg)
+        self._sample = self._x.copy()  # the filter starts at the measured angles, at rest
         self._check_start()
         self._last_seq = msg.seq
-        self._pending, self._commanded = True, False
         self._u = np.zeros(1)
         return self._sample.copy()
 
     def read(self) -> np.ndarray:
-        """The filter's estimate of the next state: the one taken already (the reset sample, or
-        the one :meth:`state` waited for after a command) at once, else the next the device sends
-        (blocking)."""
-        if not self._pending:
-            self._take_next()
-        self._pending = False
+        """The filter's estimate of the last state taken (at :meth:`reset`, or by the last
+        :meth:`step`)."""
         return self._x
 
-    def _take_next(self) -> None:
-        """Wait for the device's next state and filter it (and any that queued behind it)."""
-        msg = self._next_state(self.stale_s)
-        if msg is None:
+    def step(self, u: np.ndarray) -> Step:
+        """One control step on the rig: the command ``u`` (1,) through the soft arm limit and the
+        clamp, on the wire (with the 1 Hz host heartbeat when due), then the device's next sample
+        waited for and filtered (with any that queued behind it: every sample is filtered, the
+        newest acted on).
+
+        Returns the voltage sent, the recorded state (the sample's measured angles, the filter's
+        rates: as :func:`ctrlbox.hw.tlog.tlog_to_episode` rebuilds it from the log) and the
+        filter's estimate. Written in one piece, out to the safety law, the wire and the filter
+        once each (docs/architecture.md, "One control step").
+        """
+        u_motor = soft_arm_limit(self._x, u, self.voltage_limit)
+        self._command_seq += 1
+        out = [self.module.MAVLink_furuta_command_message(self._command_seq, float(u_motor[0]), 1)]
+        if time.monotonic() - self._last_heartbeat >= 1.0:  # the protocol's 1 Hz heartbeat
+            out.append(heartbeat(self.module))
+            self._last_heartbeat = time.monotonic()
+        self._sent_at[self._command_seq] = time.perf_counter_ns()
+        if len(self._sent_at) > 1000:  # commands the device never echoed
+            self._sent_at.pop(next(iter(self._sent_at)))
+        self.hw.commands += 1
+        try:
+            states = self.inbox.exchange(out, self.stale_periods * self.dt)
+        except ConnectionError as exc:  # the device went away: a clean stop
+            raise TargetError(f"{exc} ({self.port})") from exc
+        except DeviceFaultError as exc:
+            self.hw.faults.append(str(exc))
+            raise TargetError(str(exc)) from exc
+        self._u = u_motor
+        if not states:
             raise self._stale_stop(
                 f"no state from {self.port} for {self.stale_periods} periods "
                 f"({self.stale_s * 1e3:.0f} ms)"
             )
-        self._absorb(msg)
-        while self._queue:  # the host fell behind: filter every sample, act on the newest
-            self.hw.late_states += 1
-            msg = self._queue.pop(0)
-            self._absorb(msg)
-        self._sample = self._recorded(msg)
-
-    def _recorded(self, msg: Any) -> np.ndarray:
-        """The state a run records for sample ``msg``: its measured angles and the filter's rates
-        (as :func:`ctrlbox.hw.tlog.tlog_to_episode` rebuilds it from the log)."""
-        sample = self._x.copy()
-        sample[0, :2] = self._angles(msg)
-        return sample
-
-    def _absorb(self, msg: Any) -> None:
-        self.hw.states += 1
-        gap = (msg.seq - self._last_seq - 1) if self._last_seq is not None else 0
-        if gap > 0:
-            self.hw.missed_states += gap
-            for _ in range(gap):
+        counts = np.empty((len(states), 2))
+        for i, msg in enumerate(states):  # a loop, not a comprehension: no frame of its own
+            counts[i] = msg.theta_counts, msg.alpha_counts
+        angles = (counts - self._offsets) * self._rad_per_count  # (n, 2)
+        self.hw.late_states += len(states) - 1
+        for msg, z in zip(states, angles, strict=True):
+            self.hw.states += 1
+            gap = msg.seq - self._last_seq - 1
+            for _ in range(max(gap, 0)):  # dropped samples: the filter predicts across them
                 self._estimator.update(None, self._u)
-        self._last_seq = msg.seq
-        self._x = self._estimator.update(self._angles(msg)[None, :], self._u)
-        sent = self._sent_at.pop(msg.command_seq, None)
-        if sent is not None:
-            self.hw.rtt_us.append((time.perf_counter_ns() - sent) / 1e3)
-        theta = self._x[0, 0]
-        if abs(theta) > self.options.arm_limit:
-            raise TargetError(
-                f"arm at {theta:+.2f} rad is beyond the limit "
-                f"±{self.options.arm_limit:g} rad: stopped"
-            )
-
-    def state(self) -> np.ndarray:
-        """The device's last sample (measured angles, filtered rates); after a command, the next
-        one, waited for (blocking) and kept for the next :meth:`read`."""
-        if self._commanded:
-            self._take_next()
-            self._pending, self._commanded = True, False
-        return self._sample
-
-    def write(self, u: np.ndarray) -> np.ndarray:
-        u_motor = soft_arm_limit(self._x, u, self.voltage_limit)
-        try:
-            self._send_command(float(u_motor[0]), enable=1)
-            now = time.monotonic()
-            if now - self._last_heartbeat >= 1.0:  # the protocol's 1 Hz host heartbeat
-                self._heartbeat()
-        except ConnectionError as exc:  # the device went away under a write: a clean stop
-            raise TargetError(f"{exc} ({self.port})") from exc
-        self._u = u_motor
-        self._commanded = True
-        return u_motor
+            self.hw.missed_states += max(gap, 0)
+            self._last_seq = msg.seq
+            self._x = self._estimator.update(z[None, :], self._u)
+            sent = self._sent_at.pop(msg.command_seq, None)
+            if sent is not None:
+                self.hw.rtt_us.append((time.perf_counter_ns() - sent) / 1e3)
+            if abs(self._x[0, 0]) > self.options.arm_limit:
+                raise TargetError(
+                    f"arm at {self._x[0, 0]:+.2f} rad is beyond the limit "
+                    f"±{self.options.arm_limit:g} rad: stopped"
+                )
+        self._sample = self._x.copy()
+        self._sample[0, :2] = angles[-1]
+        return Step(u_motor, self._sample, self._x)
 
     def _send_command(self, voltage: float, enable: int) -> None:
         self._command_seq += 1
@@ -528,7 +493,7 @@ class HwTarget:
             "states": self.hw.states,
             "missed_states": self.hw.missed_states,
             "late_states": self.hw.late_states,
-            "behind_states": self.hw.behind_states,
+            "behind_states": self.inbox.behind_states,
             "stale_periods": self.stale_periods,
             "commands": self.hw.commands,
             "priority": self.priority,

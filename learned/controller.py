@@ -526,7 +526,9 @@ class LearnedController(StreamingStep, ControllerBase):
                 # layout of a shifted window, hence bit-identical actions.
                 window = tuple(t.contiguous() for t in window)
             with self._inference():
-                action = self.model.act(*window).float().numpy()
+                # WindowPolicy.act, called straight into the model: the step enters the model's
+                # file once (docs/architecture.md, "One control step").
+                action = self.model.predict(*window, True)[:, -1].float().numpy()
         if self.kind != "bc":
             self._ring_actions[:, both] = action[:, None]
         return action

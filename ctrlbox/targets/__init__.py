@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from ctrlbox.targets.base import SensorModel, Target, TargetConfig, TargetError
+from ctrlbox.targets.base import SensorModel, Step, Target, TargetConfig, TargetError
 
 
 def simulated_target(task: Any, model: Any = None, config: TargetConfig | None = None) -> Target:
@@ -25,4 +25,4 @@ def simulated_target(task: Any, model: Any = None, config: TargetConfig | None =
     return SimTarget(model or FurutaModel(backend="auto"), task.dt, config)
 
 
-__all__ = ["SensorModel", "Target", "TargetConfig", "TargetError", "simulated_target"]
+__all__ = ["SensorModel", "Step", "Target", "TargetConfig", "TargetError", "simulated_target"]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -15,12 +15,25 @@ class TargetError(RuntimeError):
     """The target failed (lost link, stale data, safety stop); the run ends with a zero command."""
 
 
+class Step(NamedTuple):
+    """What one :meth:`Target.step` did: the voltages ``applied`` (B,) (after safety), the
+    ``state`` (B, 4) it led to (what reward, termination and recording use: the true state in
+    sim, the measured one on a rig), and the ``estimate`` (B, 4) the next command acts on, or
+    None where the target makes it on demand (:meth:`Target.read`: a sensor model draws its noise
+    only for an estimate that is used)."""
+
+    applied: np.ndarray
+    state: np.ndarray
+    estimate: np.ndarray | None
+
+
 @runtime_checkable
 class Target(Protocol):
     """A plant the loop drives at a fixed control period ``dt``.
 
-    ``paced`` is True when :meth:`read` blocks until the next sample (hardware): the loop then
-    keeps time by the target instead of its own clock.
+    One control step is one :meth:`step`. ``paced`` is True when :meth:`step` waits for the
+    device's next sample (hardware): the loop then keeps time by the target instead of its own
+    clock.
     """
 
     name: str
@@ -31,13 +44,11 @@ class Target(Protocol):
         """Start episodes from states ``x0`` (B, 4) where possible; return the actual states."""
 
     def read(self) -> np.ndarray:
-        """The state estimates (B, 4) the controller acts on."""
+        """The state estimates (B, 4) the controller acts on: of the state :meth:`reset` or the
+        last :meth:`step` left."""
 
-    def state(self) -> np.ndarray:
-        """The states (B, 4) that reward, termination and recording use (true state in sim)."""
-
-    def write(self, u: np.ndarray) -> np.ndarray:
-        """Send commands (B,) to the motors; return the voltages actually applied (after safety)."""
+    def step(self, u: np.ndarray) -> Step:
+        """Send commands (B,) to the motors through the target's safety, one control period on."""
 
     def stop(self) -> None:
         """Command zero volts now. Called on every exit path; must not raise."""

@@ -5,7 +5,7 @@ through gymnasium's vector API, driven by the one control loop (:mod:`ctrlbox.lo
 one column, episode ``i``'s seed drawn from ``SeedSequence([seed, i])``, so an episode's start
 depends on neither the batch size nor the other episodes) and runs
 ``gymnasium.make_vec(env_id, B, vectorization_mode="sync")``; what a controller reads is the
-environment's observation (B, state_dim), as float64. ``write`` clips the actions to the action
+environment's observation (B, state_dim), as float64. ``step`` clips the actions to the action
 space (what the environment accepts, and what stable-baselines3 does before a step) and steps
 the environments once. A gym task's environment rewards and ends its own episodes: this target's
 :meth:`reward` and :meth:`terminated` give the last step's, and the loop reads them where a
@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from ctrlbox.targets.base import TargetConfig
+from ctrlbox.targets.base import Step, TargetConfig
 from ctrlbox.tasks import get_task
 from ctrlbox.tasks.gym_tasks import make_vec_env
 
@@ -70,10 +70,7 @@ class GymTarget:
     def read(self) -> np.ndarray:
         return self._obs
 
-    def state(self) -> np.ndarray:
-        return self._obs
-
-    def write(self, u: np.ndarray) -> np.ndarray:
+    def step(self, u: np.ndarray) -> Step:
         n = self._obs.shape[0]
         applied = np.clip(np.asarray(u, dtype=float).reshape(n), self._low, self._high)
         obs, reward, terminated, _, _ = self._env.step(applied.reshape(n, 1).astype(self._dtype))
@@ -81,7 +78,7 @@ class GymTarget:
         self._reward = np.asarray(reward, dtype=float)
         # Truncation is the environment's time limit, the task's horizon: the loop ends there.
         self._ended = np.asarray(terminated, dtype=bool)
-        return applied
+        return Step(applied, self._obs, self._obs)
 
     def reward(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
         """The environments' rewards of the last step (the task's reward on a gym task)."""

@@ -9,7 +9,7 @@ import numpy as np
 
 import ctrlbox.values as values
 from ctrlbox.model import FurutaModel
-from ctrlbox.targets.base import SensorModel, TargetConfig
+from ctrlbox.targets.base import SensorModel, Step, TargetConfig
 from ctrlbox.targets.safety import soft_arm_limit
 
 
@@ -130,14 +130,19 @@ class SimTarget:
             return None
         return delay[-1].copy()
 
-    def state(self) -> np.ndarray:
-        return self.x
-
     def write(self, u: np.ndarray) -> np.ndarray:
+        """The soft arm limit and the clamp on the estimate the controller saw, then one period
+        of the plant; returns the voltages applied."""
         u_motor = soft_arm_limit(self._estimate, u, self.voltage_limit)
         self.x = self.model.step_batch(self.x, u_motor, self.dt).copy()
         self._u_last = u_motor
         return u_motor
+
+    def step(self, u: np.ndarray) -> Step:
+        """:meth:`write`; the estimate of the new state comes from :meth:`read` with a sensor
+        model (its noise drawn when read), at once without one."""
+        u_motor = self.write(u)
+        return Step(u_motor, self.x, None if self.sensor is not None else self.read())
 
     def stop(self) -> None:
         self._u_last = np.zeros_like(self._u_last)

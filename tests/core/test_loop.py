@@ -221,7 +221,9 @@ def test_a_target_error_stops_the_motor_and_keeps_the_partial_run():
     assert result.stop_reason == "target stopped: link lost"
     assert target.log[-1] == ("stop", 0.0)
     assert len(result.episodes) == 1
-    assert result.episodes[0].steps == 30 and result.episodes[0].terminated
+    # 30 good reads: the first estimate and 29 steps'; the 30th step's read failed, so that step
+    # (its command sent, its state never estimated) is not kept.
+    assert result.episodes[0].steps == 29 and result.episodes[0].terminated
     assert result.summary()["target_stats"] == {"reads": 31}
 
 

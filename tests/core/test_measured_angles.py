@@ -85,9 +85,9 @@ def test_the_target_measures_the_current_state_not_the_delayed_one():
     np.testing.assert_array_equal(target.measured(), on_grid(x0[:, :2]))
     target.read()
     for _ in range(5):
-        target.write(np.array([1.0]))
+        _, state, _ = target.step(np.array([1.0]))
         estimate = target.read()
-        now = target.state()[:, :2]
+        now = state[:, :2]
         np.testing.assert_array_equal(target.measured(), on_grid(now))
     # The estimator, three periods behind, still lags the fast-swinging pendulum.
     assert abs(estimate[0, 1] - now[0, 1]) > 10 * STEP

@@ -47,7 +47,7 @@ def test_an_episode_runs_at_real_time_priority_and_stop_puts_the_normal_one_back
         assert sched.calls == []  # connecting is not the episode
         target.reset(np.zeros((1, 4)))
         assert sched.calls == [(0, os.SCHED_FIFO, 10)]
-        target.write(np.zeros(1))
+        target.step(np.zeros(1))
         sent = target.hw.commands
         target.stop()
         assert target.hw.commands == sent + 1  # the zero command first
@@ -67,7 +67,7 @@ def test_where_real_time_is_not_allowed_the_episode_runs_at_normal_priority(emul
     try:
         target.reset(np.zeros((1, 4)))
         target.read()
-        target.write(np.zeros(1))
+        target.step(np.zeros(1))
         target.stop()
         assert sched.calls == [] and target.stats()["priority"] == 0
     finally:

@@ -49,24 +49,26 @@ def _walk(link: Path, streaming: bool) -> list[tuple[str, list[str]]]:
         if event == "call" and (f := _project_file(frame.f_code.co_filename)) is not None:
             events.append((f, frame.f_code.co_name))
 
-    read, reads = HwTarget.read, [0]
+    # Traced from the controller's third call (the warm-up left out) to its fourth: the step.
+    policy = type(controller)
+    act, calls = policy.__call__, [0]
 
-    def traced_read(self):  # tracing from the loop's third step on (the warm-up left out)
-        reads[0] += 1
-        if reads[0] == 3:
+    def traced_act(self, *args, **kwargs):
+        calls[0] += 1
+        if calls[0] == 3:
             sys.setprofile(profile)
-        elif reads[0] == 4:
+        elif calls[0] == 4:
             sys.setprofile(None)
-        return read(self)
+        return act(self, *args, **kwargs)
 
-    HwTarget.read = traced_read
+    policy.__call__ = traced_act
     try:
         loop.run(target, controller, task, loop.LoopConfig(horizon=8))
     finally:
         sys.setprofile(None)
-        HwTarget.read = read
+        policy.__call__ = act
         target.close()
-    start = events.index(("hw/target.py", "read"))
+    start = next(i for i, (f, _) in enumerate(events) if f == "learned/controller.py")
     walk: list[tuple[str, list[str]]] = []
     for f, name in events[start:]:
         if walk and walk[-1][0] == f:
@@ -77,45 +79,23 @@ def _walk(link: Path, streaming: bool) -> list[tuple[str, list[str]]]:
     return walk
 
 
-def _collapsed(files: list[str]) -> list[str]:
-    """``files`` with each repeat of the filter's (target, estimators) pair folded into one: a
-    sample that queued behind the traced (slow) step is filtered as the step's own is."""
-    out: list[str] = []
-    for f in files:
-        out.append(f)
-        if out[-4:] == ["hw/target.py", "ctrlbox/estimators.py"] * 2:
-            del out[-2:]
-    return out
-
-
-# What one step enters, in order: the estimate the last step's sample left (read), the policy
-# (act), the command (write), the reward, then the device's next sample filtered (the next
-# step's estimate) and the task's box on it. Only the model's files differ between the modes.
-READ = ["hw/target.py"]
-WRITE_TO_END = [
-    "hw/target.py",  # write
-    "ctrlbox/targets/safety.py",  # the soft arm limit and the voltage clamp
-    "hw/target.py",
-    "hw/link.py",  # the command on the wire
-    "ctrlbox/tasks/furuta.py",  # the reward
-    "hw/target.py",  # state: wait for the device's next sample
-    "hw/link.py",
-    "hw/target.py",
-    "ctrlbox/estimators.py",  # the Kalman filter's update
-    "hw/target.py",
-    "ctrlbox/tasks/furuta.py",  # the box
-]
+# What one step enters, in order: the policy (act), then the rig's step (the command through the
+# safety law, on the wire, the device's next sample in, filtered: the next step's estimate), then
+# the task (the reward, the box). Only the model's files differ between the modes, and not in
+# which.
 ACT = {
-    # one LSTM call on the new tokens, the action head (tokens.py)
+    # one LSTM call on the new tokens, then the action head (tokens.py)
     "streaming": ["learned/controller.py", "learned/models/dlstm.py", "learned/models/tokens.py"],
-    # WindowPolicy.act and the token embedding (tokens.py) around the LSTM over the window
-    "window": [
-        "learned/controller.py",
-        "learned/models/tokens.py",
-        "learned/models/dlstm.py",
-        "learned/models/tokens.py",
-    ],
+    # the LSTM over the window, the token embedding and the action head (tokens.py) inside it
+    "window": ["learned/controller.py", "learned/models/dlstm.py", "learned/models/tokens.py"],
 }
+STEP_AND_TASK = [
+    "hw/target.py",  # step
+    "ctrlbox/targets/safety.py",  # the soft arm limit and the voltage clamp
+    "hw/link.py",  # the command out, the device's next sample in
+    "ctrlbox/estimators.py",  # the Kalman filter's update
+    "ctrlbox/tasks/furuta.py",  # the reward, then the box
+]
 
 
 @REALTIME  # against the emulator at 250 Hz: a stalled machine can stop the run early
@@ -123,10 +103,9 @@ ACT = {
 @pytest.mark.emulator_args("--initial", "upright")
 def test_one_control_step_enters_the_files_the_architecture_names(emulator, mode):
     walk = _walk(emulator.link_path, mode == "streaming")
-    files = _collapsed([f for f, _ in walk if not f.startswith("tests/")])
-    assert files == READ + ACT[mode] + WRITE_TO_END, walk
-    # The task is asked twice, for two things, and for nothing else.
+    files = [f for f, _ in walk if not f.startswith("tests/")]
+    assert files == ACT[mode] + STEP_AND_TASK, walk
+    # Each file entered once; the task asked for two things, and for nothing else.
+    assert len(set(files)) == len(files) == 8, files
     furuta = [n for f, names in walk if f == "ctrlbox/tasks/furuta.py" for n in names]
     assert furuta == ["reward", "_cost", "out_of_bounds"], walk
-    # Eight files besides ctrlbox/loop.py, which calls into them, in either mode.
-    assert len(set(files)) == 8, sorted(set(files))
