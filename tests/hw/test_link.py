@@ -256,3 +256,37 @@ def test_the_firmware_names_the_heartbeat_fields_as_the_generated_enums() -> Non
         0,
         3,
     )
+
+
+# --------------------------------------------------------------------- the host's inbox
+def test_the_inbox_exchange_sends_then_returns_the_next_state_with_those_queued_behind_it(
+    pty_pair,
+) -> None:
+    import time
+
+    from ctrlbox.hw.link import DeviceFaultError, Inbox
+
+    device, host = pty_pair
+    inbox = Inbox(host)
+    behind = MAV.FURUTA_STATUS_BEHIND
+    for i in range(3):  # three samples waiting (the host fell behind), the last two BEHIND
+        status = behind if i else 0
+        device.send(MAV.MAVLink_furuta_state_message(4000 * i, i, 10 + i, -i, 0, 0.0, status))
+    time.sleep(0.05)
+    states = inbox.exchange([MAV.MAVLink_furuta_command_message(7, 1.5, 1)], 1.0)
+    assert [m.seq for m in states] == [0, 1, 2]  # oldest first, none dropped
+    assert [m.theta_counts for m in states] == [10, 11, 12]
+    assert inbox.queue == [] and inbox.behind and inbox.behind_states == 2
+    (command,) = poll_until(device, 1)  # what the exchange sent, before it waited
+    assert command.get_type() == "FURUTA_COMMAND" and command.seq == 7 and command.voltage == 1.5
+    # The device's heartbeat says it caught up; then silence: no state within the timeout.
+    device.send(MAV.MAVLink_heartbeat_message(0, 8, 0, 0, 4, 3))
+    start = time.monotonic()
+    assert inbox.exchange([], 0.2) == []
+    waited = time.monotonic() - start
+    assert not inbox.behind
+    assert waited > 0.19, waited
+    # A fault raises, with the device's code and text.
+    device.send(MAV.MAVLink_furuta_fault_message(0, 3, b"encoder lost"))
+    with pytest.raises(DeviceFaultError, match="device fault 3: encoder lost"):
+        inbox.exchange([], 1.0)
