@@ -87,4 +87,12 @@ def target_class(name: str) -> Any:
     entries = registered(TARGET_GROUP)
     if name not in entries:
         raise ValueError(f"unknown target {name!r}; valid targets: {', '.join(entries)}")
-    return entries[name].load()
+    cls = entries[name].load()
+    missing = [m for m in ("reset", "read", "step", "stop", "close") if not hasattr(cls, m)]
+    if missing:  # e.g. a plugin written for the protocol before Target.step (read/state/write)
+        raise ValueError(
+            f"target {name!r} ({entries[name].value}) lacks {', '.join(missing)} of "
+            "ctrlbox.targets.Target: a step(u) returns ctrlbox.targets.Step(applied, state, "
+            "estimate) (README, 'Adding a rig')"
+        )
+    return cls
