@@ -153,7 +153,6 @@ class HwTarget:
             raise ValueError(str(exc)) from exc
         self.module = self.link.module
         self.inbox = Inbox(self.link)  # the device's states, faults and word on its pace
-        self._rad_per_count = 2 * math.pi / 2048  # until the device's configuration says
         self._command_seq = 0
         self._sent_at: dict[int, int] = {}
         self._offsets = np.zeros(2)
@@ -232,22 +231,27 @@ class HwTarget:
         """The stale-state limit in use, s."""
         return self.stale_periods * self.dt
 
+    def _wire_error(self, exc: ConnectionError | DeviceFaultError) -> TargetError:
+        """The TargetError that stops a run for ``exc``: a lost link (the port named) or the
+        device's fault (kept in the run's faults)."""
+        if isinstance(exc, DeviceFaultError):
+            self.hw.faults.append(str(exc))
+            return TargetError(str(exc))
+        return TargetError(f"{exc} ({self.port})")
+
     def _poll(self, timeout: float) -> list[Any]:
         try:
             return self.link.poll(timeout)
         except ConnectionError as exc:
-            raise TargetError(f"{exc} ({self.port})") from exc
+            raise self._wire_error(exc) from exc
 
     def _next_state(self, timeout: float) -> Any:
         """The oldest unread FURUTA_STATE, waiting up to ``timeout`` s (None: none came); a lost
         link or a device's fault raise TargetError."""
         try:
             return self.inbox.next_state(timeout)
-        except ConnectionError as exc:
-            raise TargetError(f"{exc} ({self.port})") from exc
-        except DeviceFaultError as exc:
-            self.hw.faults.append(str(exc))
-            raise TargetError(str(exc)) from exc
+        except (ConnectionError, DeviceFaultError) as exc:
+            raise self._wire_error(exc) from exc
 
     def _stale_stop(self, what: str) -> TargetError:
         """The error of a stop for stale states: the motor zeroed first, then why, and the option.
@@ -293,11 +297,8 @@ class HwTarget:
         before the episode starts, and an episode starts on a fresh state."""
         try:
             self.inbox.drop_unread()
-        except ConnectionError as exc:
-            raise TargetError(f"{exc} ({self.port})") from exc
-        except DeviceFaultError as exc:
-            self.hw.faults.append(str(exc))
-            raise TargetError(str(exc)) from exc
+        except (ConnectionError, DeviceFaultError) as exc:
+            raise self._wire_error(exc) from exc
 
     # ------------------------------------------------------------------ episodes
     def _angles(self, msg: Any) -> np.ndarray:
@@ -389,41 +390,34 @@ class HwTarget:
         filter's estimate. Written in one piece, out to the safety law, the wire and the filter
         once each (docs/architecture.md, "One control step").
         """
-        u_motor = soft_arm_limit(self._x, u, self.voltage_limit)
-        self._command_seq += 1
-        out = [self.module.MAVLink_furuta_command_message(self._command_seq, float(u_motor[0]), 1)]
+        u_motor, command = self._command(u)
+        out = [command]
         if time.monotonic() - self._last_heartbeat >= 1.0:  # the protocol's 1 Hz heartbeat
             out.append(heartbeat(self.module))
             self._last_heartbeat = time.monotonic()
-        self._sent_at[self._command_seq] = time.perf_counter_ns()
-        if len(self._sent_at) > 1000:  # commands the device never echoed
-            self._sent_at.pop(next(iter(self._sent_at)))
         self.hw.commands += 1
         try:
             states = self.inbox.exchange(out, self.stale_periods * self.dt)
-        except ConnectionError as exc:  # the device went away: a clean stop
-            raise TargetError(f"{exc} ({self.port})") from exc
-        except DeviceFaultError as exc:
-            self.hw.faults.append(str(exc))
-            raise TargetError(str(exc)) from exc
+        except (ConnectionError, DeviceFaultError) as exc:  # the device went away or faulted
+            raise self._wire_error(exc) from exc
         self._u = u_motor
         if not states:
             raise self._stale_stop(
                 f"no state from {self.port} for {self.stale_periods} periods "
                 f"({self.stale_s * 1e3:.0f} ms)"
             )
-        counts = np.empty((len(states), 2))
-        for i, msg in enumerate(states):  # a loop, not a comprehension: no frame of its own
-            counts[i] = msg.theta_counts, msg.alpha_counts
-        angles = (counts - self._offsets) * self._rad_per_count  # (n, 2)
         self.hw.late_states += len(states) - 1
-        for msg, z in zip(states, angles, strict=True):
+        for msg in states:
             self.hw.states += 1
-            gap = msg.seq - self._last_seq - 1
-            for _ in range(max(gap, 0)):  # dropped samples: the filter predicts across them
+            gap = max(msg.seq - self._last_seq - 1, 0)
+            for _ in range(gap):  # dropped samples: the filter predicts across them
                 self._estimator.update(None, self._u)
-            self.hw.missed_states += max(gap, 0)
+            self.hw.missed_states += gap
             self._last_seq = msg.seq
+            # The sample's angles (as _angles has them, written here: the step calls nothing of
+            # this file once it has been out to the wire)
+            counts = np.array([msg.theta_counts, msg.alpha_counts], dtype=float)
+            z = (counts - self._offsets) * self._rad_per_count
             self._x = self._estimator.update(z[None, :], self._u)
             sent = self._sent_at.pop(msg.command_seq, None)
             if sent is not None:
@@ -434,26 +428,35 @@ class HwTarget:
                     f"±{self.options.arm_limit:g} rad: stopped"
                 )
         self._sample = self._x.copy()
-        self._sample[0, :2] = angles[-1]
+        self._sample[0, :2] = z
         return Step(u_motor, self._sample, self._x)
 
-    def _send_command(self, voltage: float, enable: int) -> None:
+    def _command(self, u: np.ndarray | None) -> tuple[np.ndarray, Any]:
+        """The voltage (1,) and the FURUTA_COMMAND for ``u`` (1,) through the soft arm limit and
+        the clamp, motor enabled; for None, zero volts with the motor disabled (:meth:`stop`).
+        Numbered and timed for the round trip."""
+        if u is None:
+            u_motor, enable = np.zeros(1), 0
+        else:
+            u_motor, enable = soft_arm_limit(self._x, u, self.voltage_limit), 1
         self._command_seq += 1
         self._sent_at[self._command_seq] = time.perf_counter_ns()
         if len(self._sent_at) > 1000:  # commands the device never echoed
             self._sent_at.pop(next(iter(self._sent_at)))
-        self.link.send(
-            self.module.MAVLink_furuta_command_message(self._command_seq, voltage, enable)
+        command = self.module.MAVLink_furuta_command_message(
+            self._command_seq, float(u_motor[0]), enable
         )
-        self.hw.commands += 1
+        return u_motor, command
 
     def stop(self) -> None:
         """Zero volts, motor disabled, then the normal scheduler back. Never raises (it runs on
         every exit path)."""
         # The link may already be gone; then there is nothing more to do here.
         with contextlib.suppress(Exception):
-            self._send_command(0.0, enable=0)
-            self._u = np.zeros(1)
+            zero, command = self._command(None)
+            self.link.send(command)
+            self.hw.commands += 1
+            self._u = zero
             if self.link.tlog is not None:
                 self.link.tlog.flush()
         with contextlib.suppress(Exception):
