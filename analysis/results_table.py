@@ -41,6 +41,10 @@ TASK_NAMES = {
     "swingup": "Furuta swing-up",
     "stabilize": "Furuta stabilization",
 }
+# What the paper reports (its tables, datasets and claims, in the project's words), beside this
+# module in analysis/: the report's paper columns and claims table.
+PAPER_VALUES = Path(__file__).with_name("paper_values.toml")
+
 # the paper_values.toml key of each ctrlbox task
 PAPER_ENV = {
     "pendulum": "pendulum",

@@ -26,9 +26,8 @@ from ctrlbox.analysis.result_files import (
     load_probe,
     load_rig,
 )
-from ctrlbox.analysis.results_table import load_paper_values, load_results
+from ctrlbox.analysis.results_table import PAPER_VALUES, load_paper_values, load_results
 
-PAPER_VALUES = Path(__file__).with_name("paper_values.toml")
 LATENCY_FILE = "latency.json"
 
 

@@ -490,3 +490,28 @@ def test_the_dataset_table_sets_the_papers_trajectories_and_tq_beside_ours(repor
     noisy = _cells(row_of(text, "| `noisy` |", "expert"))
     noisy_row = dict(zip(header, noisy, strict=True))  # our own noise: no paper counterpart
     assert (noisy_row["paper's trajectories"], noisy_row["paper's TQ"]) == ("—", "—")
+
+
+def test_the_report_reads_the_papers_values_the_repository_ships(tmp_path):
+    """Without a paper file named, the report reads analysis/paper_values.toml: the paper's DT on
+    Furuta stabilization (Table 1: 0.46 ± 0.03) stands beside ours, and its claims get a table.
+    (Once, after the report moved into its own package, the default pointed beside the moved
+    module, found no file there and printed every paper column as —.)"""
+    from ctrlbox.analysis.report.build import build_report, read_inputs
+    from ctrlbox.analysis.results_table import PAPER_VALUES
+
+    assert PAPER_VALUES.is_file(), PAPER_VALUES
+    exp_path = tmp_path / "exp.toml"
+    exp_path.write_text(EXPERIMENT)
+    exp = load_experiment(exp_path)
+    results = tmp_path / "results"
+    for cell_id, (mean, loss) in MEANS.items():
+        write_result(results, exp, cell_id, mean, loss)
+    inputs = read_inputs(exp, results, "cpu")
+    assert not inputs.damaged, inputs.damaged
+    text = build_report(inputs, tmp_path / "report").read_text()
+    row = row_of(text, "| `clean` |", "| DT |")
+    assert "| 0.46 ± 0.03 |" in row, row
+    claims = text.split("## The paper's claims", 1)[1].split("\n## ", 1)[0]
+    assert "No claims" not in claims
+    assert "DT fails Furuta stabilization" in claims and "| **" in claims

@@ -33,6 +33,7 @@ def test_built_wheel_holds_and_imports_the_subpackages(tmp_path):
         "ctrlbox/analysis/grid/commands.py",
         "ctrlbox/analysis/report/build.py",
         "ctrlbox/model/furuta.xml",
+        "ctrlbox/analysis/paper_values.toml",
         "ctrlbox/cli.py",
     ):
         assert required in names
@@ -52,7 +53,9 @@ def test_built_wheel_holds_and_imports_the_subpackages(tmp_path):
         "import ctrlbox, ctrlbox.hw, ctrlbox.learned, ctrlbox.analysis, ctrlbox.model.mujoco_twin;"
         "import ctrlbox.analysis.grid.commands, ctrlbox.analysis.report.command;"
         f"assert ctrlbox.__file__.startswith({str(site)!r}), ctrlbox.__file__;"
-        "from ctrlbox.model.mujoco_twin import load_xml; assert '<mujoco' in load_xml()"
+        "from ctrlbox.model.mujoco_twin import load_xml; assert '<mujoco' in load_xml();"
+        "from ctrlbox.analysis.results_table import PAPER_VALUES, load_paper_values;"
+        "assert load_paper_values(PAPER_VALUES)['expert'], PAPER_VALUES"
     )
     # Run outside the source tree so that only the installed wheel can be imported.
     subprocess.run(
