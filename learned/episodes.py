@@ -119,9 +119,10 @@ def check_episode(
     return out
 
 
-def trajectory_quality(returns: Sequence[float] | np.ndarray) -> float:
-    """TQ: the mean episode return over the best one (NaN without a positive best return)."""
+def trajectory_quality(returns: Sequence[float] | np.ndarray, task: Task | str) -> float:
+    """TQ of episodes of ``task`` that returned ``returns`` (:meth:`Task.trajectory_quality`
+    of their mean; NaN without episodes)."""
     returns = np.asarray(returns, dtype=float)
-    if returns.size == 0 or not np.max(returns) > 0:
+    if returns.size == 0:
         return float("nan")
-    return float(np.mean(returns) / np.max(returns))
+    return get_task(task).trajectory_quality(float(np.mean(returns)))

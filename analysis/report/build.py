@@ -29,6 +29,7 @@ from ctrlbox.analysis.report.tables import (
     streaming_table,
     table_groups,
     timestep_table,
+    tq_note,
 )
 from ctrlbox.analysis.results_table import (
     BF16_MARK,
@@ -245,6 +246,8 @@ def build_report(inp: Inputs, out: Path) -> Path:
         "## Datasets",
         "",
         dataset_table(inp),
+        "",
+        tq_note(inp),
         "",
         "## Expert data (the paper's expert table)",
         "",

@@ -12,6 +12,7 @@ from ctrlbox.analysis.results_table import (
     DIRTY_MARK,
     MISSING,
     MODEL_NAMES,
+    PAPER_ENV,
     TASK_NAMES,
     Group,
     action_noise,
@@ -170,7 +171,7 @@ def dataset_table(inp: Inputs) -> str:
                 f"{spec.behavior} {spec.quality}",
                 str(s["episodes"]),
                 f"{s['return_mean']:.3f} ± {s['return_std']:.3f}",
-                _tq(s),
+                _tq(s, spec.task),
                 *paper_cells,
                 std,
                 str(s.get("occupied_cells", "—")),
@@ -195,13 +196,55 @@ def dataset_table(inp: Inputs) -> str:
     return md_table(header, rows)
 
 
-def _tq(stats: dict) -> str:
-    """TQ as the paper defines it, the mean trajectory return over the dataset's best; only
-    where the best return is positive (Pendulum's are negative: the ratio means nothing there)."""
-    best = stats.get("return_max")
-    if best is None or not best > 0:
+def _tq(stats: dict, task: str) -> str:
+    """TQ as the paper's numbers are made (:meth:`ctrlbox.tasks.Task.trajectory_quality`: 0 at the
+    random policy's return, 1 at the task's most); "—" for a task not installed here."""
+    from ctrlbox.tasks import get_task
+
+    try:
+        spec = get_task(task)
+    except ValueError:
         return "—"
-    return f"{stats['return_mean'] / best:.2f}"
+    return f"{spec.trajectory_quality(stats['return_mean']):.2f}"
+
+
+def tq_note(inp: Inputs) -> str:
+    """How the TQ column is made, the random policy's return of each task, and whether the
+    paper's printed TQs follow from its own data returns the same way."""
+    from ctrlbox.tasks import get_task
+
+    tasks = list(dict.fromkeys(spec.task for spec in inp.experiment.datasets.values()))
+    floors = ", ".join(
+        f"{t} {get_task(t).random_return:g} (most {get_task(t).max_return:g})" for t in tasks
+    )
+    checks, agree = [], 0
+    for row in inp.paper.get("dataset", []):
+        task = next((t for t, env in PAPER_ENV.items() if env == row.get("env")), None)
+        data = next(
+            (e for e in inp.paper.get(row.get("kind"), []) if e.get("env") == row.get("env")
+             and e.get("model") == "data"),
+            None,
+        )  # fmt: skip
+        if task is None or data is None or "tq" not in row:
+            continue
+        ours = get_task(task).trajectory_quality(data["mean"])
+        agree += round(ours, 2) == round(row["tq"], 2)
+        checks.append(f"{TASK_NAMES.get(task, task)} {row['kind']} {data['mean']:g} → {ours:.2f} "
+                      f"(printed {row['tq']:.2f})")  # fmt: skip
+    text = (
+        "TQ (trajectory quality, Schweighofer et al. 2021): where a dataset's mean return stands "
+        "between the uniformly random policy's return on its task (0) and the most an episode "
+        "of the task can return (1). The random policy's mean returns, 100 episodes "
+        f"(`ctrlbox eval -c random --task TASK --episodes 100`): {floors}."
+    )
+    if checks:
+        text += (
+            " The paper calls TQ the mean return relative to the best; its own data returns, "
+            f"made into TQ this way, give the TQ it prints for {agree} of its {len(checks)} "
+            f"datasets: {'; '.join(checks)}. A ratio to a dataset's best episode could not "
+            "give its swing-up expert's 0.49 from 2.93 ± 0.63."
+        )
+    return text
 
 
 def _ratio(a: float, b: float) -> str:

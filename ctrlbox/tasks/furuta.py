@@ -140,6 +140,7 @@ def furuta_task(
     start: Callable[[np.random.Generator, int], np.ndarray],
     env_id: str = "",
     experts: tuple[str, ...] = (),
+    random_return: float = 0.0,
 ) -> Task:
     """A task on the Furuta plant: its reward, box and observation, 1500 steps at 250 Hz, volts
     within the rig's limit; ``start`` draws its start states (``(rng, n) -> (n, 4)``)."""
@@ -156,6 +157,7 @@ def furuta_task(
         act_dim=1,
         max_action=VOLTAGE_LIMIT,
         experts=experts,
+        random_return=random_return,
         return_scale=1.0,
         observe=observation,
         reward=reward,
@@ -170,6 +172,7 @@ FURUTA_TASKS: dict[str, Task] = {
         _start_swingup,
         "ctrlbox/FurutaSwingUp-v0",
         ("energy+lqr",),
+        random_return=0.0022,  # ± 0.0031 over 100 episodes: random volts never swing it up
     ),
     "stabilize": furuta_task(
         "stabilize",
@@ -177,5 +180,6 @@ FURUTA_TASKS: dict[str, Task] = {
         _start_stabilize,
         "ctrlbox/FurutaStabilize-v0",
         ("lqr",),
+        random_return=0.357,  # ± 0.161 over 100 episodes: it falls out of the box in ~0.4 s
     ),
 }

@@ -123,6 +123,7 @@ PENDULUM = Task(
     # return-conditioned model reads to O(1..10), as the Furuta returns (≤ 6) are.
     return_scale=100.0,
     max_step_reward=0.0,
+    random_return=-1204.1,  # ± 291.5 over 100 episodes (gymnasium's own sampler: -1207.6)
     obs_dtype="float32",
     observe=_as_observation,
 )
@@ -141,6 +142,7 @@ INVERTED_PENDULUM = Task(
     experts=("invpend-lqr",),
     return_scale=100.0,  # returns in [1, 1000]
     max_step_reward=1.0,
+    random_return=5.17,  # ± 3.11 over 100 episodes: the pole falls within a few steps
     obs_dtype="float64",
     observe=_as_observation,
 )

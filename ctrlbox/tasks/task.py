@@ -54,6 +54,9 @@ class Task:
     experts : registered controllers (or ``A+B`` handovers) that solve the task, best first.
     return_scale : returns-to-go are divided by it before a return-conditioned model sees them.
     max_step_reward : the most one step can earn (None: ``dt``, the Furuta reward's bound).
+    random_return : the mean return of the uniformly random policy on the task (``ctrlbox eval
+        -c random --task NAME --episodes 100``, seed 0; the Furuta tasks on the paper's plant):
+        the floor of :meth:`trajectory_quality`.
     obs_dtype : dtype of the environment's observations (what datasets store).
     """
 
@@ -74,6 +77,7 @@ class Task:
     experts: tuple[str, ...] = ()
     return_scale: float = 1.0
     max_step_reward: float | None = None
+    random_return: float = 0.0
     obs_dtype: str = "float32"
 
     def __post_init__(self) -> None:
@@ -94,6 +98,15 @@ class Task:
         """The most an episode can return (``horizon × max_step_reward``)."""
         per_step = self.dt if self.max_step_reward is None else self.max_step_reward
         return self.horizon * per_step
+
+    def trajectory_quality(self, mean_return: float) -> float:
+        """TQ (Schweighofer et al. 2021), the quality of data whose episodes return
+        ``mean_return`` on average: 0 at the random policy's return, 1 at the most an episode
+        can return, ``(mean − random_return) / (max_return − random_return)``. With it the
+        paper's own data returns give its dataset table's TQ (e.g. Furuta swing-up 2.93 → 0.49,
+        Pendulum-v1 −207.53 → 0.83), which a ratio to the dataset's best episode cannot (a
+        swing-up expert of 2.93 ± 0.63 would need an episode of 5.98)."""
+        return float((mean_return - self.random_return) / (self.max_return - self.random_return))
 
     @property
     def is_gym(self) -> bool:

@@ -76,7 +76,8 @@ def test_minari_loads_it_directly_and_recovers_our_env():
 
 def test_tq_and_return_stats_from_known_returns():
     rng = np.random.default_rng(2)
-    # Returns 1.0, 2.0 and 4.5: mean 2.5, TQ 2.5 / 4.5.
+    # Returns 1.0, 2.0 and 4.5: mean 2.5; TQ places it between swing-up's random policy (0.0022)
+    # and the most a swing-up episode returns (1500 steps × 0.004 = 6).
     eps = [fake_episode(rng, 10, reward_value=v / 10) for v in (1.0, 2.0, 4.5)]
     ds.write_dataset("ctrlbox/swingup/tq-v0", eps, "swingup", "ppo", "replay")
     (row,) = ds.list_datasets()
@@ -89,8 +90,8 @@ def test_tq_and_return_stats_from_known_returns():
     assert (row.episodes, row.steps) == (3, 30)
     assert row.return_mean == pytest.approx(2.5)
     assert row.return_std == pytest.approx(np.std([1.0, 2.0, 4.5]))
-    assert row.tq == pytest.approx(2.5 / 4.5)
-    assert ds.trajectory_quality([]) != ds.trajectory_quality([])  # NaN
+    assert row.tq == pytest.approx((2.5 - 0.0022) / (6.0 - 0.0022))
+    assert ds.trajectory_quality([], "swingup") != ds.trajectory_quality([], "swingup")  # NaN
 
 
 def test_a_failed_write_leaves_nothing_behind(minari_root, monkeypatch):
