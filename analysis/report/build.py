@@ -19,6 +19,8 @@ from ctrlbox.analysis.report.claims import answer_section, claims_table
 from ctrlbox.analysis.report.conclusion import FAILS, HOLDS, budget_phrase, conclusion
 from ctrlbox.analysis.report.inputs import LATENCY_FILE, Inputs, read_inputs
 from ctrlbox.analysis.report.tables import (
+    budget_groups,
+    budget_table,
     dataset_table,
     labels_table,
     noise_data,
@@ -63,6 +65,15 @@ def make_figures(inp: Inputs, out: Path) -> dict[str, Path | None]:
             r["learning_curve"] for r in g.results.values()
         )
     made["learning_curves"] = figures.learning_curves(curves, fig_dir / "learning_curves.png")
+
+    budgets: dict[str, dict[str, dict[str, list]]] = {}
+    for name, (dataset, model, _, _), g_here, g_long in budget_groups(inp):
+        title = f"{TASK_NAMES.get(exp.datasets[dataset].task)} ({dataset})"
+        for budget, g in ((inp.budget, g_here), (name, g_long)):
+            budgets.setdefault(title, {}).setdefault(budget, {}).setdefault(model, []).extend(
+                r["learning_curve"] for _, r in sorted(g.results.items())
+            )
+    made["budget_curves"] = figures.budget_curves(budgets, fig_dir / "budget_curves.png")
 
     sigmas, paper, release, _ = noise_data(inp)
     made["noise_sweep"] = figures.noise_sweep(
@@ -195,6 +206,19 @@ def _provenance_section(inp: Inputs) -> list[str]:
     return [*lines, ""]
 
 
+def _longer_budgets(exp, budget) -> str:
+    """The experiment's budgets of more steps than ``budget``, each as the file defines it."""
+    longer = [b for b in exp.budgets.values() if b.steps > budget.steps]
+    return (
+        "; ".join(
+            f"`{b.name}`: {b.epochs} epochs of {b.steps_per_epoch:,} steps, warm-up "
+            f"{b.warmup_steps:,}"
+            for b in longer
+        )
+        or "no budget of the experiment file has more steps"
+    )
+
+
 def build_report(inp: Inputs, out: Path) -> Path:
     """Write ``OUT/REPORT.md`` and its figures; return the report's path."""
     from ctrlbox.atomic import write_bytes
@@ -259,6 +283,23 @@ def build_report(inp: Inputs, out: Path) -> Path:
             out,
             "Return per epoch, correct models, each seed a line.",
             "no expert cells yet",
+        ),
+        "",
+        "## The budget: more training steps",
+        "",
+        f"Every other table of this report is at the `{budget.name}` budget. The cells below "
+        f"were also trained for longer ({_longer_budgets(exp, budget)}), each evaluated after "
+        f"every epoch; beside them the same cells at `{budget.name}`.",
+        "",
+        budget_table(inp),
+        "",
+        _figure(
+            made,
+            "budget_curves",
+            out,
+            f"Return per epoch at the longer budget (solid) and at `{budget.name}` (dashed), "
+            "each seed a line; the step axis is logarithmic.",
+            "no cell trained at a longer budget yet",
         ),
         "",
         "## Replay data (the paper's replay table)",

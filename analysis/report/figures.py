@@ -63,6 +63,40 @@ def learning_curves(panels: dict[str, dict[str, list[list[dict]]]], path: Path) 
     return _save(fig, path)
 
 
+def budget_curves(
+    panels: dict[str, dict[str, dict[str, list[list[dict]]]]], path: Path
+) -> Path | None:
+    """panels: title -> budget -> model -> one learning curve per seed (rows with step,
+    return_mean). The first budget of a panel is drawn dashed (the shorter), the others solid;
+    the step axis is logarithmic so that 6,000 and 120,000 steps both read."""
+    panels = {t: b for t, b in panels.items() if any(c for m in b.values() for c in m.values())}
+    if not panels:
+        return None
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2), squeeze=False)
+    for ax, (title, budgets) in zip(axes[0], panels.items(), strict=True):
+        for k, (budget, models) in enumerate(budgets.items()):
+            style = "o--" if k == 0 else "o-"
+            for model, curves in models.items():
+                for i, curve in enumerate(curves):
+                    ax.plot(
+                        [r["step"] for r in curve],
+                        [r["return_mean"] for r in curve],
+                        style,
+                        color=COLOURS[model],
+                        alpha=0.4 if k == 0 else 0.8,
+                        ms=3,
+                        label=f"{NAMES[model]}, {budget}" if i == 0 else None,
+                    )
+        ax.set_xscale("log")
+        ax.set_title(title)
+        ax.set_xlabel("training step")
+        ax.set_ylabel("return (30 episodes)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
 def noise_sweep(
     sigmas: list[float],
     paper: dict[str, list[list[float]]],

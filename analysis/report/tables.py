@@ -208,6 +208,50 @@ def _tq(stats: dict, task: str) -> str:
     return f"{spec.trajectory_quality(stats['return_mean']):.2f}"
 
 
+def budget_groups(inp: Inputs) -> list[tuple[str, tuple, Group, Group]]:
+    """(budget, key, this budget's group, that budget's group) for every group of cells with a
+    result at a budget of more steps than the report's (``inp.other_budgets``)."""
+    out = []
+    for name, results in inp.other_budgets.items():
+        longer = group_cells(inp.experiment.cells, results)
+        here = group_cells(inp.experiment.cells, inp.results)
+        for key, g in longer.items():
+            if g.results:
+                out.append((name, key, here[key], g))
+    return out
+
+
+def budget_table(inp: Inputs) -> str:
+    """The cells trained at a longer budget beside the same cells at the report's: per seed the
+    final return, over seeds the mean, and each seed's best epoch at either budget."""
+    found = budget_groups(inp)
+    if not found:
+        return f"_No cell has a result at a budget of more steps than `{inp.budget}` yet._"
+    seeds = sorted({s for *_, g_long in found for s in g_long.seeds})
+    rows = []
+    for name, (dataset, model, options, compat), g_here, g_long in found:
+        label = MODEL_NAMES[model] + "".join(f" {k}={v}" for k, v in options)
+        for budget, g in ((inp.budget, g_here), (name, g_long)):
+            best = [
+                max(r["learning_curve"], key=lambda row: row["return_mean"])
+                for _, r in sorted(g.results.items())
+                if r.get("learning_curve")
+            ]
+            rows.append(
+                [
+                    f"`{dataset}`",
+                    label,
+                    compat,
+                    f"`{budget}` ({inp.experiment.budget(budget).steps:,} steps)",
+                    *(g.per_seed(s) for s in seeds),
+                    g.over_seeds(),
+                    ", ".join(f"{b['return_mean']:.3f} (step {b['step']:,})" for b in best) or "—",
+                ]
+            )
+    header = ["data", "model", "compat", "budget", *(f"seed {s}" for s in seeds)]
+    return md_table([*header, "over seeds: mean [95 % CI]", "best epoch (return, step)"], rows)
+
+
 def tq_note(inp: Inputs) -> str:
     """How the TQ column is made, the random policy's return of each task, and whether the
     paper's printed TQs follow from its own data returns the same way."""

@@ -67,27 +67,34 @@ MEANS = {
 
 
 def write_result(
-    folder: Path, exp, cell_id: str, mean: float, loss: float, precision: str = "fp32"
+    folder: Path,
+    exp,
+    cell_id: str,
+    mean: float,
+    loss: float,
+    precision: str = "fp32",
+    budget: str = "cpu",
 ) -> None:
     cell = next(c for c in exp.cells if c.id == cell_id)
+    epochs = exp.budget(budget).epochs
     curve = [
         {
             "epoch": e,
             "step": 3000 * e,
             "loss": loss * (3 - e),
-            "return_mean": mean * e / 2,
+            "return_mean": mean * e / epochs,
             "return_std": 0.01,
             "train_seconds": 600.0,
             "train_cpu_seconds": 590.0,
             "steps_per_second": 5.0,
             "loss_blocks": [loss * (3 - e)] * 30,
         }
-        for e in (1, 2)
+        for e in range(1, epochs + 1)
     ]
     result = {
         "format": RESULT_FORMAT,
         "cell": cell.as_dict(),
-        "budget": exp.budget("cpu").as_dict(),
+        "budget": exp.budget(budget).as_dict(),
         "dataset": {"id": exp.datasets[cell.dataset].id, "sha256": "0" * 64},
         "returns": [mean - 0.01, mean + 0.01],
         "mean": mean,
@@ -99,7 +106,7 @@ def write_result(
         "precision": precision,
         "code": {"git_commit": "abcdef1234567890", "torch": "2.13.0", "ctrlbox": "0.1.0"},
     }
-    path = folder / ("cpu" if precision == "fp32" else f"cpu-{precision}") / f"{cell_id}.json"
+    path = folder / (budget if precision == "fp32" else f"{budget}-{precision}") / f"{cell_id}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(result))
 
@@ -515,3 +522,31 @@ def test_the_report_reads_the_papers_values_the_repository_ships(tmp_path):
     claims = text.split("## The paper's claims", 1)[1].split("\n## ", 1)[0]
     assert "No claims" not in claims
     assert "DT fails Furuta stabilization" in claims and "| **" in claims
+
+
+def test_a_cell_at_the_paper_budget_stands_beside_the_same_cell_at_cpu(tmp_path):
+    """A DT seed trained for 40 epochs: the budget table shows it beside the three `cpu` seeds,
+    with the epoch where it did best, and its learning curve is drawn with theirs."""
+    from ctrlbox.analysis.report.build import build_report, read_inputs
+
+    paper_budget = (
+        "\n[budgets.paper]\nepochs = 40\nsteps_per_epoch = 3000\nwarmup_steps = 10000\n"
+        "eval_episodes = 30\n"
+    )
+    text, out = make_report(tmp_path, extra=paper_budget)
+    assert "_No cell has a result at a budget of more steps than `cpu` yet._" in text
+    exp = load_experiment(tmp_path / "exp.toml")
+    results = tmp_path / "results"
+    # mean 4.0 at the end; write_result's curve rises linearly: best at the last epoch
+    write_result(results, exp, "clean.dt.paper.s0", 4.0, 6e-4, budget="paper")
+    paper = tmp_path / "paper.toml"
+    text = build_report(read_inputs(exp, results, "cpu", paper), out).read_text()
+    section = text.split("## The budget: more training steps", 1)[1].split("\n## ", 1)[0]
+    assert "`paper`: 40 epochs of 3,000 steps, warm-up 10,000" in section
+    cpu_row = row_of(section, "`clean`", "| DT |", "`cpu` (6,000 steps)")
+    assert "| 0.900 ± 0.010 | 1.100 ± 0.010 | 0.700 ± 0.010 |" in cpu_row
+    long_row = row_of(section, "`clean`", "| DT |", "`paper` (120,000 steps)")
+    assert "| 4.000 ± 0.010 | missing | missing |" in long_row
+    assert "4.000 (1 of 3 seeds)" in long_row and "4.000 (step 120,000)" in long_row
+    assert (out / "figures" / "budget_curves.png").stat().st_size > 1000
+    assert "budget_curves.png" in section
