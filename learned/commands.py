@@ -20,12 +20,10 @@ from typing import Annotated, Any, NoReturn
 import typer
 
 from ctrlbox.console import JsonSummary, TaskName, check_number, fail, make_console
+from ctrlbox.learned.choices import QUALITIES
 from ctrlbox.model.params import PARAMS_HELP
 
-
-class Quality(StrEnum):
-    expert = "expert"
-    replay = "replay"
+Quality = StrEnum("Quality", {q: q for q in QUALITIES})
 
 
 class ActionLabels(StrEnum):
@@ -61,9 +59,13 @@ def collect(
         TaskName.swingup
     ),
     quality: Annotated[
-        Quality,
-        typer.Option(help="expert: rollouts of the behaviour; replay: all of PPO's training data."),
-    ] = Quality.expert,
+        Quality | None,
+        typer.Option(
+            help="expert: rollouts of the behaviour; replay: all of PPO's training data; "
+            "random: the random policy's rollouts. Default: random for --behavior random, "
+            "expert otherwise."
+        ),
+    ] = None,
     episodes: Annotated[
         int | None, typer.Option(min=1, help="Episodes to collect (expert data; default 200).")
     ] = None,
@@ -124,6 +126,10 @@ def collect(
     if (dataset_root() / dataset_id).exists() and not overwrite:
         fail(f"dataset {dataset_id} exists already; pick another --name or pass --overwrite")
     ppo = behavior == "ppo"
+    if quality is None:
+        quality = Quality.random if behavior == "random" else Quality.expert
+    if (quality is Quality.random) != (behavior == "random"):
+        fail("--quality random goes with --behavior random, and only with it")
     if quality is Quality.replay and not ppo:
         fail("replay data are PPO's training transitions: use --behavior ppo")
     if quality is Quality.replay and (episodes is not None or ppo_policy is not None):

@@ -36,6 +36,7 @@ import numpy as np
 
 import ctrlbox
 from ctrlbox.atomic import replace_folder
+from ctrlbox.learned.choices import QUALITIES
 from ctrlbox.learned.episodes import DatasetError, check_episode, trajectory_quality
 from ctrlbox.learned.safe_read import UnusableFileError, read_file
 from ctrlbox.results import EpisodeResult
@@ -44,7 +45,6 @@ from ctrlbox.tasks import get_task
 NAMESPACE = "ctrlbox"
 METADATA_KEY = "ctrlbox"
 DATA_FORMAT = "arrow"  # Minari's default, HDF5, needs h5py
-QUALITIES = ("expert", "replay")
 _TMP_PREFIX = ".ctrlbox-tmp-"
 
 

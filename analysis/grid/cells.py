@@ -553,7 +553,7 @@ def collect_command(spec: DatasetSpec, experiment: Experiment, executable: str) 
     """The ``ctrlbox collect`` command line that makes dataset ``spec``."""
     cmd = [executable, "collect", "--task", spec.task, "--behavior", spec.behavior]
     cmd += ["--name", spec.name, "--quality", spec.quality]
-    if spec.episodes is not None and spec.quality == "expert":
+    if spec.episodes is not None and spec.quality != "replay":
         cmd += ["--episodes", str(spec.episodes)]
     for key, value in spec.options.items():
         flag = "--" + key.replace("_", "-")

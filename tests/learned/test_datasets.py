@@ -342,3 +342,23 @@ def test_collect_on_a_rigs_parameters_records_them_and_its_data_obey_that_plant(
     rig.write_text("Mp = -1\n")
     res = runner.invoke(app, [*args, "--name", "bad", "--params", str(rig)])
     assert res.exit_code == 2 and "rig.toml:1: Mp must be > 0" in res.output
+
+
+def test_the_random_policy_collects_random_data_whose_tq_is_zero():
+    """--behavior random collects D4RL's third kind (quality random by default), and its TQ, the
+    random policy's own return placed on the task's scale, is ~0 (20 episodes: TQ's standard
+    error ~0.007); random quality with another behaviour, or the reverse, is refused."""
+    app = typer.Typer()
+    app.command(name="collect")(collect)
+    app.command(name="datasets")(datasets)
+    runner = CliRunner()
+    args = ["collect", "--task", "stabilize", "--behavior", "random", "--episodes", "20"]
+    res = runner.invoke(app, [*args, "--name", "rnd", "--json"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout.strip().splitlines()[-1])
+    assert summary["quality"] == "random" and summary["behavior"] == "random"
+    assert abs(summary["tq"]) < 0.04, summary
+    res = runner.invoke(app, [*args, "--name", "rnd2", "--quality", "expert"])
+    assert res.exit_code == 2 and "--quality random goes with --behavior random" in res.output
+    res = runner.invoke(app, ["collect", "--behavior", "lqr", "--quality", "random", "--name", "q"])
+    assert res.exit_code == 2 and "--behavior random" in res.output
