@@ -261,7 +261,7 @@ def tq_note(inp: Inputs) -> str:
     floors = ", ".join(
         f"{t} {get_task(t).random_return:g} (most {get_task(t).max_return:g})" for t in tasks
     )
-    checks, agree = [], 0
+    checks, agree, ratio, most = [], 0, "", 3.0
     for row in inp.paper.get("dataset", []):
         task = next((t for t, env in PAPER_ENV.items() if env == row.get("env")), None)
         data = next(
@@ -273,6 +273,17 @@ def tq_note(inp: Inputs) -> str:
             continue
         ours = get_task(task).trajectory_quality(data["mean"])
         agree += round(ours, 2) == round(row["tq"], 2)
+        if data.get("std") and row["tq"] > 0 and data["mean"] > 0:
+            best = data["mean"] / row["tq"]  # the best episode a mean-over-best TQ would need
+            sds = (best - data["mean"]) / data["std"]
+            if sds > most:  # the dataset where that reading is least plausible
+                most = sds
+                ratio = (
+                    f" A ratio to a dataset's best episode could not give its "
+                    f"{TASK_NAMES.get(task, task)} {row['kind']} TQ of {row['tq']:.2f} from "
+                    f"{data['mean']:g} ± {data['std']:g}: the best episode would be "
+                    f"{best:.2f}, {sds:.1f} standard deviations above the mean."
+                )
         checks.append(f"{TASK_NAMES.get(task, task)} {row['kind']} {data['mean']:g} → {ours:.2f} "
                       f"(printed {row['tq']:.2f})")  # fmt: skip
     text = (
@@ -285,8 +296,7 @@ def tq_note(inp: Inputs) -> str:
         text += (
             " The paper calls TQ the mean return relative to the best; its own data returns, "
             f"made into TQ this way, give the TQ it prints for {agree} of its {len(checks)} "
-            f"datasets: {'; '.join(checks)}. A ratio to a dataset's best episode could not "
-            "give its swing-up expert's 0.49 from 2.93 ± 0.63."
+            f"datasets: {'; '.join(checks)}.{ratio}"
         )
     return text
 

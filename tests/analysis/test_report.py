@@ -519,6 +519,10 @@ def test_the_report_reads_the_papers_values_the_repository_ships(tmp_path):
     text = build_report(inputs, tmp_path / "report").read_text()
     row = row_of(text, "| `clean` |", "| DT |")
     assert "| 0.46 ± 0.03 |" in row, row
+    # TQ from the paper's own data returns against the TQ it prints (independent numbers of the
+    # paper): Table 1's Furuta swing-up expert 2.93 -> 0.49, as the appendix prints
+    assert "give the TQ it prints for 4 of its 6 datasets" in text
+    assert "Furuta swing-up expert 2.93 → 0.49 (printed 0.49)" in text
     claims = text.split("## The paper's claims", 1)[1].split("\n## ", 1)[0]
     assert "No claims" not in claims
     assert "DT fails Furuta stabilization" in claims and "| **" in claims
