@@ -24,6 +24,7 @@ _BUILTIN = {
         "energy": "ctrlbox.controllers.energy:EnergySwingUp",
         "pendulum-energy": "ctrlbox.controllers.pendulum:PendulumEnergy",
         "invpend-lqr": "ctrlbox.controllers.invpend:InvPendLQR",
+        "random": "ctrlbox.controllers.random_policy:RandomController",
     },
     TARGET_GROUP: {
         "sim": "ctrlbox.targets.sim:SimTarget",

@@ -1,15 +1,54 @@
 """The tasks and their registry: the Furuta tasks (``swingup``, ``stabilize``:
-:mod:`ctrlbox.tasks.furuta`, their gymnasium environments in :mod:`ctrlbox.tasks.envs`) and the
-gymnasium ones (``pendulum``, ``inverted-pendulum``: :mod:`ctrlbox.tasks.gym_tasks`); what every
-task brings is :class:`~ctrlbox.tasks.task.Task`."""
+:mod:`ctrlbox.tasks.furuta`, their gymnasium environments in :mod:`ctrlbox.tasks.envs`), the
+gymnasium ones (``pendulum``, ``inverted-pendulum``: :mod:`ctrlbox.tasks.gym_tasks`), and any an
+installed package registers under the entry-point group ``ctrlbox.tasks`` (README, "Adding a
+task"); what every task brings is :class:`~ctrlbox.tasks.task.Task`."""
 
 from __future__ import annotations
+
+import warnings
+from collections.abc import Iterable
+from importlib.metadata import EntryPoint, entry_points
 
 from ctrlbox.tasks.furuta import FURUTA_TASKS, HORIZON, observation, out_of_bounds, reward
 from ctrlbox.tasks.gym_tasks import GYM_TASKS
 from ctrlbox.tasks.task import KINDS, Task
 
+TASK_GROUP = "ctrlbox.tasks"
+
+
+def plugin_tasks(eps: Iterable[EntryPoint], taken: Iterable[str]) -> dict[str, Task]:
+    """The tasks the entry points ``eps`` name (each a :class:`Task`, or a callable returning
+    one, named as its entry point). One that fails to load, is no Task, is named otherwise, or
+    takes a name in ``taken`` is left out with a one-line warning: a broken plugin never stops
+    ctrlbox."""
+    found: dict[str, Task] = {}
+    taken = set(taken)
+    for ep in eps:
+        where = f"task plugin {ep.name!r} ({ep.value})"
+        try:
+            task = ep.load()
+            if callable(task) and not isinstance(task, Task):
+                task = task()
+        except Exception as exc:  # a plugin's own bug: say it and go on without it
+            warnings.warn(f"{where} could not be loaded, left out: {exc}", stacklevel=2)
+            continue
+        if not isinstance(task, Task) or task.name != ep.name or ep.name in taken | set(found):
+            why = (
+                "is not a ctrlbox.tasks.Task"
+                if not isinstance(task, Task)
+                else f"is named {task.name!r}"
+                if task.name != ep.name
+                else "takes a name already registered"
+            )
+            warnings.warn(f"{where} {why}, left out", stacklevel=2)
+            continue
+        found[ep.name] = task
+    return found
+
+
 TASKS: dict[str, Task] = {**FURUTA_TASKS, **GYM_TASKS}
+TASKS.update(plugin_tasks(entry_points(group=TASK_GROUP), TASKS))
 
 
 def get_task(name: str | Task) -> Task:
@@ -45,10 +84,12 @@ __all__ = [
     "HORIZON",
     "KINDS",
     "TASKS",
+    "TASK_GROUP",
     "Task",
     "check_controller",
     "get_task",
     "observation",
     "out_of_bounds",
+    "plugin_tasks",
     "reward",
 ]
