@@ -168,6 +168,18 @@ def stabilization_answer(inp: Inputs) -> EnvAnswer:
         )
         verdict = {1: "DLSTM ahead", -1: "DT ahead", 0: "not separated"}[sign]
         rows.append(f"{label}: {verdict} (DLSTM {seed_text(dl)}; DT {seed_text(dt)}; {test})")
+    # the same question on the PPO expert's noise-free data (the paper's behaviour policy)
+    for key in _ppo_stabilize(inp):
+        dt, dl = (_seeds(groups.get((key, m, (), "paper"))) for m in ("dt", "dlstm"))
+        if not dt or not dl:
+            continue
+        sign, test = ahead(dl, dt, thresholds=True)
+        label = f"`{key}` (PPO's data)"
+        (ans.dlstm_ahead if sign > 0 else ans.dt_ahead if sign < 0 else ans.not_separated).append(
+            label
+        )
+        verdict = {1: "DLSTM ahead", -1: "DT ahead", 0: "not separated"}[sign]
+        rows.append(f"{label}: {verdict} (DLSTM {seed_text(dl)}; DT {seed_text(dt)}; {test})")
     # DT's timestep embedding, where its cells exist
     ts_parts, ts_open = [], []
     for (dataset, model, options, compat), g in groups.items():

@@ -490,3 +490,29 @@ def test_results_from_uncommitted_code_are_marked_and_listed(tmp_path):
     noise_row = line_of(text, "| 0.5 |", "`noisy`")
     assert DIRTY_MARK.strip() in noise_row  # over seeds: BC has a seed from uncommitted code
     assert "2 cells from uncommitted code" in text
+
+
+def test_the_transformer_question_reads_the_ppo_experts_data_too(tmp_path):
+    """On the PPO expert's data (the paper's behaviour policy), DLSTM holding on every seed where
+    DT falls on every seed is a second place where DLSTM is ahead, named in the stabilization
+    answer and the overall one; without DLSTM cells there the question skips those data."""
+    cells = {k: v for k, v in BASE.items() if k.startswith("clean.")}
+    experiment = EXPERIMENT.split('[[grid]]\ntable = "noise"')[0] + PPO_DATA.replace(
+        'models = ["dt"]', 'models = ["dt", "dlstm"]'
+    )
+    ppo = {"ppo.dt.paper": (0.8, 1.0, 0.9), "ppo.dlstm.paper": (5.98, 5.97, 5.99)}
+    text, _ = make(tmp_path, cells={**cells, **ppo}, experiment=experiment)
+    answer = section(text, "Answer")
+    line = line_of(answer, "Furuta stabilization", "does the transformer matter?")
+    assert "`ppo` (PPO's data): DLSTM ahead (DLSTM holds on 3 of 3 seeds" in line
+    assert "DT falls on 3 of 3 seeds (0.800, 1.000, 0.900)" in line
+    assert (
+        "DLSTM is ahead at" in line and "`ppo` (PPO's data)" in line.split("DLSTM is ahead at")[1]
+    )
+    overall = line_of(answer, "**Overall")
+    assert "`ppo` (PPO's data)" in overall
+    (tmp_path / "b").mkdir()
+    text, _ = make(tmp_path / "b", cells={**cells, "ppo.dt.paper": (0.8, 1.0, 0.9)},
+                   experiment=experiment)  # fmt: skip
+    line = line_of(section(text, "Answer"), "Furuta stabilization", "does the transformer matter?")
+    assert "`ppo`" not in line
