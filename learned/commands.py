@@ -305,7 +305,8 @@ def datasets(
 ) -> None:
     """List the local ctrlbox datasets: episodes, steps, return and trajectory quality (TQ).
 
-    TQ is the mean episode return over the best one in the dataset. Example: ctrlbox datasets
+    TQ places the mean episode return between the task's random policy (0) and the most an
+    episode of the task can return (1). Example: ctrlbox datasets
     """
     from rich import box
     from rich.table import Table
@@ -323,7 +324,8 @@ def datasets(
         )
         return
     # The id is what a user types next (ctrlbox train --dataset ID): never cut. The task is part
-    # of it. On a narrow terminal behaviour and quality go on a line under the id.
+    # of it. On a narrow terminal behaviour, quality and steps go on a line under the id, and the
+    # return's std under its mean, so that a 42-character id and every number fit 80 columns.
     wide = console.width >= 110
     title = f"ctrlbox datasets under {dataset_root()}"
     if wide:
@@ -334,20 +336,23 @@ def datasets(
     if wide:
         table.add_column("behaviour")
         table.add_column("quality")
-    for col in ("episodes", "steps", "return (mean ± std)" if wide else "return", "TQ"):
+    columns = ("episodes", "steps", "return (mean ± std)") if wide else ("episodes", "return")
+    for col in (*columns, "TQ"):
         table.add_column(col, justify="right", no_wrap=True)
     id_width = max(24, *(len(r.id) for r in rows))
     for r in rows:
         if r.error:
-            labels, numbers = [f"[red]{r.error}[/]", ""], ["", "", "", ""]
+            labels, steps, numbers = [f"[red]{r.error}[/]", ""], "", ["", "", ""]
         else:
-            labels = [r.behavior_label, r.quality]
-            ret = f"{r.return_mean:.3f} ± {r.return_std:.3f}"
-            numbers = [str(r.episodes), str(r.steps), ret, f"{r.tq:.3f}"]
+            labels, steps = [r.behavior_label, r.quality], f"{r.steps} steps"
+            mean, std = f"{r.return_mean:.3f}", f"± {r.return_std:.3f}"
+            ret = f"{mean} {std}" if wide else f"{mean}\n{std}"
+            numbers = [str(r.episodes), ret, f"{r.tq:.3f}"]
         if wide:
-            table.add_row(r.id, *labels, *numbers)
+            table.add_row(r.id, *labels, numbers[0], str(r.steps) if steps else "", *numbers[1:])
         else:  # the labels wrap to the ids' width: a long one must not widen the column
-            under = textwrap.fill(", ".join(filter(None, labels)), id_width, break_on_hyphens=False)
+            text = ", ".join(filter(None, [*labels, steps]))
+            under = textwrap.fill(text, id_width, break_on_hyphens=False)
             table.add_row(f"{r.id}\n[dim]{under}[/]", *numbers)
     console.print(table)
 

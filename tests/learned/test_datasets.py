@@ -279,7 +279,10 @@ def test_a_noisy_dataset_is_described_with_its_noise_not_as_expert_data():
     for columns in ("80", "200"):
         res = CliRunner().invoke(app, ["datasets"], env={"COLUMNS": columns})
         assert res.exit_code == 0, res.output
-        words = " ".join(res.output.split())  # a narrow table wraps the label under the id
+        # a narrow table wraps the label under the id, in the id's column (the numbers' column
+        # may hold a std beside it)
+        width = max(len(i) for i in rows) if columns == "80" else None
+        words = " ".join(" ".join(line[:width].split()) for line in res.output.splitlines())
         assert "lqr with 0.5 V action noise (intended labels)" in words, res.output
         assert "ctrlbox/stabilize/noisy-v0" in res.output and "…" not in res.output
         assert max(len(line) for line in res.output.splitlines()) <= int(columns)
@@ -358,6 +361,14 @@ def test_the_random_policy_collects_random_data_whose_tq_is_zero():
     summary = json.loads(res.stdout.strip().splitlines()[-1])
     assert summary["quality"] == "random" and summary["behavior"] == "random"
     assert abs(summary["tq"]) < 0.04, summary
+    # a long id (42 characters, as the grid's) and every number still fit an 80-column terminal
+    res = runner.invoke(app, [*args, "--name", "grid-rnd-n05-intended", "--json"])
+    long_id = json.loads(res.stdout.strip().splitlines()[-1])["id"]
+    assert len(long_id) == 42, long_id
+    res = runner.invoke(app, ["datasets"], env={"COLUMNS": "80"})
+    assert res.exit_code == 0 and long_id in res.output and "…" not in res.output, res.output
+    assert f"{summary['return_mean']:.3f}" in res.output and f"{summary['tq']:.3f}" in res.output
+    assert max(len(line) for line in res.output.splitlines()) <= 80
     res = runner.invoke(app, [*args, "--name", "rnd2", "--quality", "expert"])
     assert res.exit_code == 2 and "--quality random goes with --behavior random" in res.output
     res = runner.invoke(app, ["collect", "--behavior", "lqr", "--quality", "random", "--name", "q"])
