@@ -34,6 +34,15 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+def _label_axes(ax, title: str, ylabel: str, legend_size: int = 8) -> None:
+    """A panel's title, the training-step axis, ``ylabel``, a light grid and the legend."""
+    ax.set_title(title)
+    ax.set_xlabel("training step")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=legend_size)
+
+
 def learning_curves(panels: dict[str, dict[str, list[list[dict]]]], path: Path) -> Path | None:
     """panels: title -> model -> one learning curve per seed (rows with step, return_mean)."""
     panels = {t: m for t, m in panels.items() if any(m.values())}
@@ -55,11 +64,7 @@ def learning_curves(panels: dict[str, dict[str, list[list[dict]]]], path: Path) 
                     ms=3,
                     label=NAMES[model] if i == 0 else None,
                 )
-        ax.set_title(title)
-        ax.set_xlabel("training step")
-        ax.set_ylabel("return (30 episodes)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        _label_axes(ax, title, "return (30 episodes)")
     return _save(fig, path)
 
 
@@ -89,11 +94,7 @@ def budget_curves(
                         label=f"{NAMES[model]}, {budget}" if i == 0 else None,
                     )
         ax.set_xscale("log")
-        ax.set_title(title)
-        ax.set_xlabel("training step")
-        ax.set_ylabel("return (30 episodes)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        _label_axes(ax, title, "return (30 episodes)")
     return _save(fig, path)
 
 
@@ -164,11 +165,7 @@ def loss_curves(
                     label=label if i == 0 else None,
                 )
         ax.set_yscale("log")
-        ax.set_title(title)
-        ax.set_xlabel("training step")
-        ax.set_ylabel("training loss (MSE, V²)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        _label_axes(ax, title, "training loss (MSE, V²)", legend_size=7)
     return _save(fig, path)
 
 

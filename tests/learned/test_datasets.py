@@ -28,6 +28,14 @@ def minari_root(tmp_path, monkeypatch):
     return root
 
 
+def _cli() -> typer.Typer:
+    """The two dataset commands as the ctrlbox CLI registers them."""
+    app = typer.Typer()
+    app.command(name="collect")(collect)
+    app.command(name="datasets")(datasets)
+    return app
+
+
 def fake_episode(rng, T, terminated=False, reward_value=None):
     states = rng.normal(size=(T + 1, 4))
     term = np.zeros(T, dtype=bool)
@@ -220,9 +228,7 @@ def test_tiny_ppo_replay_counts_every_transition_and_policy_reloads(tmp_path):
 
 
 def test_commands_collect_and_list(tmp_path):
-    app = typer.Typer()
-    app.command(name="collect")(collect)
-    app.command(name="datasets")(datasets)
+    app = _cli()
     runner = CliRunner()
     args = ["collect", "--task", "stabilize", "--behavior", "lqr", "--episodes", "3"]
     res = runner.invoke(app, [*args, "--name", "lqr-test", "--json"])
@@ -273,9 +279,7 @@ def test_a_noisy_dataset_is_described_with_its_noise_not_as_expert_data():
     assert rows["ctrlbox/stabilize/noisy-v0"].behavior == "lqr"  # the registered name stays
     assert rows["ctrlbox/stabilize/noisy-v0"].behavior_label == "lqr with 0.5 V action noise"
     assert rows["ctrlbox/stabilize/clean-v0"].behavior_label == "lqr"
-    app = typer.Typer()
-    app.command(name="collect")(collect)
-    app.command(name="datasets")(datasets)
+    app = _cli()
     for columns in ("80", "200"):
         res = CliRunner().invoke(app, ["datasets"], env={"COLUMNS": columns})
         assert res.exit_code == 0, res.output
@@ -314,9 +318,7 @@ def test_collect_on_a_rigs_parameters_records_them_and_its_data_obey_that_plant(
 
     rig = tmp_path / "rig.toml"
     rig.write_text("Mp = 0.030\nLp = 0.16\nCr = 0.002\n")
-    app = typer.Typer()
-    app.command(name="collect")(collect)
-    app.command(name="datasets")(datasets)
+    app = _cli()
     runner = CliRunner()
     args = ["collect", "--task", "stabilize", "--behavior", "lqr", "--episodes", "2"]
     res = runner.invoke(app, [*args, "--name", "rig-data", "--params", str(rig)])
@@ -351,9 +353,7 @@ def test_the_random_policy_collects_random_data_whose_tq_is_zero():
     """--behavior random collects D4RL's third kind (quality random by default), and its TQ, the
     random policy's own return placed on the task's scale, is ~0 (20 episodes: TQ's standard
     error ~0.007); random quality with another behaviour, or the reverse, is refused."""
-    app = typer.Typer()
-    app.command(name="collect")(collect)
-    app.command(name="datasets")(datasets)
+    app = _cli()
     runner = CliRunner()
     args = ["collect", "--task", "stabilize", "--behavior", "random", "--episodes", "20"]
     res = runner.invoke(app, [*args, "--name", "rnd", "--json"])
