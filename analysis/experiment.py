@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 import ctrlbox.values as values
-from ctrlbox.learned.choices import COMPATS, KINDS, QUALITIES
+from ctrlbox.learned.choices import COMPATS, KINDS, QUALITIES, default_quality
 from ctrlbox.learned.train import TrainConfig
 from ctrlbox.tomlfile import read_toml
 
@@ -287,7 +287,7 @@ def load_experiment(path: str | Path, known_tasks: list[str] | None = None) -> E
                     f"dataset {key}: unknown collect option {k!r}; "
                     f"options: {', '.join(sorted(COLLECT_OPTIONS))}",
                 )
-        quality = table.get("quality", "random" if table.get("behavior") == "random" else "expert")
+        quality = table.get("quality", default_quality(str(table.get("behavior"))))
         if quality not in QUALITIES:
             raise err(
                 _line_of(lines, header, key="quality"), f"quality must be {' or '.join(QUALITIES)}"

@@ -177,7 +177,7 @@ def load_paper_values(path: Path, damaged: dict[Path, str] | None = None) -> dic
         return {}
 
 
-def _paper_entry(values: dict[str, Any], table: str, task: str, model: str) -> dict | None:
+def paper_entry(values: dict[str, Any], table: str, task: str, model: str) -> dict | None:
     """The paper's entry for (table, environment, model); None if it reports none."""
     env = PAPER_ENV.get(task, task)
     return next(
@@ -202,7 +202,7 @@ def paper_dataset(
 
 def paper_value(values: dict[str, Any], table: str, task: str, model: str) -> str:
     """The paper's number for (table, environment, model), as it reports it; "—" if none."""
-    entry = _paper_entry(values, table, task, model)
+    entry = paper_entry(values, table, task, model)
     if entry is None:
         return "—"
     text = f"{entry['mean']:.2f}"
@@ -213,7 +213,7 @@ def paper_value(values: dict[str, Any], table: str, task: str, model: str) -> st
 
 def paper_number(values: dict[str, Any], table: str, task: str, model: str) -> float | None:
     """The paper's mean for (table, environment, model) as a number; None if it reports none."""
-    entry = _paper_entry(values, table, task, model)
+    entry = paper_entry(values, table, task, model)
     return None if entry is None else float(entry["mean"])
 
 

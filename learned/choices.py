@@ -13,3 +13,9 @@ DEVICES = ("auto", "cpu", "cuda")
 # a dataset's kind, as D4RL names them: a behaviour's rollouts, all of PPO's training data, or the
 # random policy's rollouts (the floor of trajectory quality)
 QUALITIES = ("expert", "replay", "random")
+
+
+def default_quality(behavior: str) -> str:
+    """The quality a dataset of ``behavior`` has unless it says otherwise: the random policy's
+    rollouts are random data, every other behaviour's expert data."""
+    return "random" if behavior == "random" else "expert"

@@ -20,7 +20,7 @@ from typing import Annotated, Any, NoReturn
 import typer
 
 from ctrlbox.console import JsonSummary, TaskName, check_number, fail, make_console
-from ctrlbox.learned.choices import QUALITIES
+from ctrlbox.learned.choices import QUALITIES, default_quality
 from ctrlbox.model.params import PARAMS_HELP
 
 Quality = StrEnum("Quality", {q: q for q in QUALITIES})
@@ -127,7 +127,7 @@ def collect(
         fail(f"dataset {dataset_id} exists already; pick another --name or pass --overwrite")
     ppo = behavior == "ppo"
     if quality is None:
-        quality = Quality.random if behavior == "random" else Quality.expert
+        quality = Quality(default_quality(behavior))
     if (quality is Quality.random) != (behavior == "random"):
         fail("--quality random goes with --behavior random, and only with it")
     if quality is Quality.replay and not ppo:
@@ -342,18 +342,17 @@ def datasets(
     id_width = max(24, *(len(r.id) for r in rows))
     for r in rows:
         if r.error:
-            labels, steps, numbers = [f"[red]{r.error}[/]", ""], "", ["", "", ""]
+            labels, episodes, steps, ret, tq = [f"[red]{r.error}[/]", ""], "", "", "", ""
         else:
-            labels, steps = [r.behavior_label, r.quality], f"{r.steps} steps"
-            mean, std = f"{r.return_mean:.3f}", f"± {r.return_std:.3f}"
-            ret = f"{mean} {std}" if wide else f"{mean}\n{std}"
-            numbers = [str(r.episodes), ret, f"{r.tq:.3f}"]
+            labels, episodes, steps = [r.behavior_label, r.quality], str(r.episodes), str(r.steps)
+            gap = " " if wide else "\n"  # narrow: the std under the mean
+            ret, tq = f"{r.return_mean:.3f}{gap}± {r.return_std:.3f}", f"{r.tq:.3f}"
         if wide:
-            table.add_row(r.id, *labels, numbers[0], str(r.steps) if steps else "", *numbers[1:])
+            table.add_row(r.id, *labels, episodes, steps, ret, tq)
         else:  # the labels wrap to the ids' width: a long one must not widen the column
-            text = ", ".join(filter(None, [*labels, steps]))
+            text = ", ".join(filter(None, [*labels, steps and f"{steps} steps"]))
             under = textwrap.fill(text, id_width, break_on_hyphens=False)
-            table.add_row(f"{r.id}\n[dim]{under}[/]", *numbers)
+            table.add_row(f"{r.id}\n[dim]{under}[/]", episodes, ret, tq)
     console.print(table)
 
 

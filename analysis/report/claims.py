@@ -155,26 +155,21 @@ def stabilization_answer(inp: Inputs) -> EnvAnswer:
         ans.sentences.append(f"{where}: not measured (no result of the stabilization cells).")
         return ans
     ans.measured = True
-    # does the transformer matter: DLSTM against DT, σ by σ
-    rows = []
-    for s in sigmas:
-        dt, dl = sweep[s]["dt"], sweep[s]["dlstm"]
-        if not dt or not dl:
-            continue
-        sign, test = ahead(dl, dt, thresholds=True)
-        label = _sig(s)
-        (ans.dlstm_ahead if sign > 0 else ans.dt_ahead if sign < 0 else ans.not_separated).append(
-            label
+    # does the transformer matter: DLSTM against DT, σ by σ of the LQR's data, then on the PPO
+    # expert's noise-free data (the paper's behaviour policy)
+    compared = [(_sig(s), sweep[s]["dt"], sweep[s]["dlstm"]) for s in sigmas]
+    compared += [
+        (
+            f"`{key}` (PPO's data)",
+            *(_seeds(groups.get((key, m, (), "paper"))) for m in ("dt", "dlstm")),
         )
-        verdict = {1: "DLSTM ahead", -1: "DT ahead", 0: "not separated"}[sign]
-        rows.append(f"{label}: {verdict} (DLSTM {seed_text(dl)}; DT {seed_text(dt)}; {test})")
-    # the same question on the PPO expert's noise-free data (the paper's behaviour policy)
-    for key in _ppo_stabilize(inp):
-        dt, dl = (_seeds(groups.get((key, m, (), "paper"))) for m in ("dt", "dlstm"))
+        for key in _ppo_stabilize(inp)
+    ]
+    rows = []
+    for label, dt, dl in compared:
         if not dt or not dl:
             continue
         sign, test = ahead(dl, dt, thresholds=True)
-        label = f"`{key}` (PPO's data)"
         (ans.dlstm_ahead if sign > 0 else ans.dt_ahead if sign < 0 else ans.not_separated).append(
             label
         )

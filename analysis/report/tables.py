@@ -20,6 +20,7 @@ from ctrlbox.analysis.results_table import (
     is_dirty,
     mean_ci,
     paper_dataset,
+    paper_entry,
     paper_value,
 )
 
@@ -212,9 +213,9 @@ def budget_groups(inp: Inputs) -> list[tuple[str, tuple, Group, Group]]:
     """(budget, key, this budget's group, that budget's group) for every group of cells with a
     result at a budget of more steps than the report's (``inp.other_budgets``)."""
     out = []
+    here = group_cells(inp.experiment.cells, inp.results)
     for name, results in inp.other_budgets.items():
         longer = group_cells(inp.experiment.cells, results)
-        here = group_cells(inp.experiment.cells, inp.results)
         for key, g in longer.items():
             if g.results:
                 out.append((name, key, here[key], g))
@@ -259,17 +260,13 @@ def tq_note(inp: Inputs) -> str:
 
     tasks = list(dict.fromkeys(spec.task for spec in inp.experiment.datasets.values()))
     floors = ", ".join(
-        f"{t} {get_task(t).random_return:g} (most {get_task(t).max_return:g})" for t in tasks
+        f"{t.name} {t.random_return:g} (most {t.max_return:g})" for t in map(get_task, tasks)
     )
     checks, agree, ratio, most = [], 0, "", 3.0
     for row in inp.paper.get("dataset", []):
         task = next((t for t, env in PAPER_ENV.items() if env == row.get("env")), None)
-        data = next(
-            (e for e in inp.paper.get(row.get("kind"), []) if e.get("env") == row.get("env")
-             and e.get("model") == "data"),
-            None,
-        )  # fmt: skip
-        if task is None or data is None or "tq" not in row:
+        data = None if task is None else paper_entry(inp.paper, row.get("kind"), task, "data")
+        if data is None or "tq" not in row:
             continue
         ours = get_task(task).trajectory_quality(data["mean"])
         agree += round(ours, 2) == round(row["tq"], 2)

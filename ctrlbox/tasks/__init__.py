@@ -33,17 +33,17 @@ def plugin_tasks(eps: Iterable[EntryPoint], taken: Iterable[str]) -> dict[str, T
         except Exception as exc:  # a plugin's own bug: say it and go on without it
             warnings.warn(f"{where} could not be loaded, left out: {exc}", stacklevel=2)
             continue
-        if not isinstance(task, Task) or task.name != ep.name or ep.name in taken | set(found):
-            why = (
-                "is not a ctrlbox.tasks.Task"
-                if not isinstance(task, Task)
-                else f"is named {task.name!r}"
-                if task.name != ep.name
-                else "takes a name already registered"
-            )
-            warnings.warn(f"{where} {why}, left out", stacklevel=2)
+        if not isinstance(task, Task):
+            why = "is not a ctrlbox.tasks.Task"
+        elif task.name != ep.name:
+            why = f"is named {task.name!r}"
+        elif ep.name in taken:
+            why = "takes a name already registered"
+        else:
+            found[ep.name] = task
+            taken.add(ep.name)
             continue
-        found[ep.name] = task
+        warnings.warn(f"{where} {why}, left out", stacklevel=2)
     return found
 
 

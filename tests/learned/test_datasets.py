@@ -28,6 +28,12 @@ def minari_root(tmp_path, monkeypatch):
     return root
 
 
+def _collected(res) -> dict:
+    """The JSON summary on the last line of a ``collect --json`` that succeeded."""
+    assert res.exit_code == 0, res.output
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
 def _cli() -> typer.Typer:
     """The two dataset commands as the ctrlbox CLI registers them."""
     app = typer.Typer()
@@ -231,9 +237,7 @@ def test_commands_collect_and_list(tmp_path):
     app = _cli()
     runner = CliRunner()
     args = ["collect", "--task", "stabilize", "--behavior", "lqr", "--episodes", "3"]
-    res = runner.invoke(app, [*args, "--name", "lqr-test", "--json"])
-    assert res.exit_code == 0, res.output
-    summary = json.loads(res.stdout.strip().splitlines()[-1])
+    summary = _collected(runner.invoke(app, [*args, "--name", "lqr-test", "--json"]))
     assert summary["id"] == "ctrlbox/stabilize/lqr-test-v0" and summary["episodes"] == 3
     assert summary["return_mean"] > 5.9
     res = runner.invoke(app, [*args, "--name", "lqr-test"])
@@ -356,14 +360,12 @@ def test_the_random_policy_collects_random_data_whose_tq_is_zero():
     app = _cli()
     runner = CliRunner()
     args = ["collect", "--task", "stabilize", "--behavior", "random", "--episodes", "20"]
-    res = runner.invoke(app, [*args, "--name", "rnd", "--json"])
-    assert res.exit_code == 0, res.output
-    summary = json.loads(res.stdout.strip().splitlines()[-1])
+    summary = _collected(runner.invoke(app, [*args, "--name", "rnd", "--json"]))
     assert summary["quality"] == "random" and summary["behavior"] == "random"
     assert abs(summary["tq"]) < 0.04, summary
     # a long id (42 characters, as the grid's) and every number still fit an 80-column terminal
     res = runner.invoke(app, [*args, "--name", "grid-rnd-n05-intended", "--json"])
-    long_id = json.loads(res.stdout.strip().splitlines()[-1])["id"]
+    long_id = _collected(res)["id"]
     assert len(long_id) == 42, long_id
     res = runner.invoke(app, ["datasets"], env={"COLUMNS": "80"})
     assert res.exit_code == 0 and long_id in res.output and "…" not in res.output, res.output
