@@ -27,12 +27,13 @@ checkpoint folders differ. Each member is the cell ``train()`` would train alone
   ``clip_grad_norm_`` takes it over the lone model's). AdamW is elementwise, so one AdamW over the
   stacked weights is N AdamWs; its moments are stacked the same way and a member's slice of them is
   its own optimizer state.
-- **checkpoints**: after each epoch every member writes its own checkpoint, in the standard format
-  (its weights as the lone model's ``state_dict``, its optimizer state as the lone AdamW's
-  ``state_dict``, its sampler and generator states), its learning curve and its evaluation, as
-  ``train()`` does. So ``ctrlbox train --resume`` continues any member alone, every loader reads it,
-  and a killed pack resumes: members that are an epoch behind the others train (as a smaller pack)
-  until they catch up, then the pack goes on together.
+- **checkpoints**: after each epoch, and inside it every ``CHECKPOINT_EVERY_S`` as ``train()``
+  saves, every member writes its own checkpoint, in the standard format (its weights as the lone
+  model's ``state_dict``, its optimizer state as the lone AdamW's ``state_dict``, its sampler and
+  generator states, the epoch's losses so far), and after each epoch its learning curve and its
+  evaluation, as ``train()`` does. So ``ctrlbox train --resume`` continues any member alone, every
+  loader reads it, and a killed pack resumes: members behind the others train (as a smaller pack)
+  until they reach the next one's step, then the pack goes on together.
 
 On the CPU a member's losses agree with the lone cell's to float rounding (the batched matmul and
 the grouped reductions may round differently; tests/learned/test_pack.py measures it). A pack of 1
@@ -370,8 +371,8 @@ class _Member:
     index: int  # its place in the caller's list
 
 
-def saved_epochs(cfg: TrainConfig) -> int:
-    """Epochs the checkpoint at ``cfg.out`` holds (0 where there is none)."""
+def saved_steps(cfg: TrainConfig) -> int:
+    """Training steps the checkpoint at ``cfg.out`` holds (0 where there is none)."""
     from pathlib import Path
 
     from ctrlbox.learned.checkpoint import CheckpointError, checkpoint_info
@@ -379,10 +380,9 @@ def saved_epochs(cfg: TrainConfig) -> int:
     if not (Path(cfg.out) / "config.json").is_file():
         return 0
     try:
-        step = int(checkpoint_info(cfg.out)["meta"].get("step", 0))
-    except CheckpointError:
+        return int(checkpoint_info(cfg.out)["meta"].get("step", 0))
+    except (CheckpointError, TypeError, ValueError):
         return 0
-    return step // cfg.steps_per_epoch
 
 
 def check_packable(cfgs: Sequence[TrainConfig]) -> None:
@@ -428,7 +428,7 @@ def train_pack(
             curves.append(
                 train(
                     cfg,
-                    resume=resume and saved_epochs(cfg) > 0,
+                    resume=resume and saved_steps(cfg) > 0,
                     on_step=None if on_step is None else lambda s, loss: on_step(s, [loss]),
                     on_epoch=None if on_epoch is None else lambda row, i=i: on_epoch(i, row),
                     eval_batch_size=eval_batch_size,
@@ -436,15 +436,15 @@ def train_pack(
                 )
             )
         return curves
-    done = [saved_epochs(c) if resume else 0 for c in cfgs]
+    done = [saved_steps(c) if resume else 0 for c in cfgs]
     curves: list[list[dict]] = [[] for _ in cfgs]
-    epochs = cfgs[0].epochs
-    while min(done) < epochs:
+    total = cfgs[0].epochs * cfgs[0].steps_per_epoch
+    while min(done) < total:
         # The members furthest behind train (as a pack of their own) up to the next ones.
         least = min(done)
-        until = min([d for d in done if d > least] + [epochs])
+        until = min([d for d in done if d > least] + [total])
         chosen = [i for i, d in enumerate(done) if d == least]
-        got = _train_epochs(
+        got = _train_steps(
             [cfgs[i] for i in chosen],
             chosen,
             resume=least > 0,
@@ -469,7 +469,7 @@ def _saved_curve(cfg: TrainConfig) -> list[dict]:
     return json.loads((Path(cfg.out) / "learning_curve.json").read_text())
 
 
-def _train_epochs(
+def _train_steps(
     cfgs: list[TrainConfig],
     indices: list[int],
     resume: bool,
@@ -479,9 +479,11 @@ def _train_epochs(
     eval_batch_size: int | None,
     on_eval: Callable[[int, int], None] | None,
 ) -> list[list[dict]]:
-    """Train ``cfgs`` (all at the same epoch) as one pack up to epoch ``until``."""
-    from ctrlbox.learned.train import evaluation_row, prepare
+    """Train ``cfgs`` (all at the same step) as one pack up to step ``until``: evaluated at each
+    epoch's end, saved inside an epoch as ``train()`` saves, and at ``until`` wherever it falls."""
+    from ctrlbox.learned.train import EpochClock, checkpoint_every_s, evaluation_row, prepare
 
+    every = checkpoint_every_s()
     members = []
     for cfg, index in zip(cfgs, indices, strict=True):
         run = prepare(cfg, resume=resume)  # seeds torch's generator, as train() does
@@ -504,11 +506,15 @@ def _train_epochs(
     if first.step > 0:
         _load_optimizer(optimizer, scheduler, members)
     step = first.step
-    for epoch in range(step // cfg0.steps_per_epoch, until):
+    while step < until:
+        epoch, spe = step // cfg0.steps_per_epoch, cfg0.steps_per_epoch
+        end = min(until, (epoch + 1) * spe)
         ensemble.train()
+        # each member's epoch so far (saved inside it by an earlier pack or run), and this one's
+        clocks = [EpochClock(m.run.epoch_progress) for m in members]
         losses: list[list[float]] = []
-        started, cpu_started = time.perf_counter(), time.process_time()
-        for _ in range(cfg0.steps_per_epoch):
+        saved = time.monotonic()
+        while step < end:
             batches = [m.run.sampler.batch(first.batch_size) for m in members]
             losses.append(
                 pack_step(
@@ -524,30 +530,57 @@ def _train_epochs(
             step += 1
             if on_step is not None:
                 on_step(step, losses[-1])
-        train_s, train_cpu_s = time.perf_counter() - started, time.process_time() - cpu_started
-        per_member = np.asarray(losses).T  # (N, steps)
-        for k, member in enumerate(members):
+            if step < end and time.monotonic() - saved >= every:
+                _save_members(members, ensemble, optimizer, scheduler, clocks, losses, step)
+                saved = time.monotonic()
+        inside = step < (epoch + 1) * spe
+        _save_members(members, ensemble, optimizer, scheduler, clocks, losses, step, inside)
+        if inside:  # stopped inside the epoch, at another member's step
+            break
+        for member in members:
             run = member.run
-            run.step = step
-            _unpack_member(ensemble, optimizer, scheduler, member, k)
+            epoch_so_far, run.epoch_progress = run.epoch_progress or {}, None
             run.save(member.generator.get_state())
             if on_eval is not None:
                 on_eval(member.index, epoch + 1)
             row = evaluation_row(
                 run,
                 epoch,
-                list(per_member[k]),
-                train_s,
-                train_cpu_s / n,
+                epoch_so_far["losses"],
+                epoch_so_far["train_seconds"],
+                epoch_so_far["train_cpu_seconds"],
                 eval_batch_size,
             )
             row["pack_size"] = n
-            row["pack_train_cpu_seconds"] = train_cpu_s
+            row["pack_train_cpu_seconds"] = epoch_so_far["pack_train_cpu_seconds"]
             run.curve.append(row)
             run.save(member.generator.get_state(), curve=True)
             if on_epoch is not None:
                 on_epoch(member.index, row)
     return [m.run.curve for m in members]
+
+
+def _save_members(
+    members: list[_Member],
+    ensemble: nn.Module,
+    optimizer: Any,
+    scheduler: Any,
+    clocks: list[Any],
+    losses: list[list[float]],
+    step: int,
+    save: bool = True,
+) -> None:
+    """Every member's weights and optimizer state out of the pack into its lone model and AdamW,
+    with its epoch so far (``clocks``: each one's ``EpochClock``); written to its checkpoint
+    with ``save`` (inside an epoch; at its end the caller saves after the evaluation)."""
+    per_member = np.asarray(losses, dtype=float).reshape(len(losses), len(members)).T
+    for k, member in enumerate(members):
+        run = member.run
+        run.step = step
+        _unpack_member(ensemble, optimizer, scheduler, member, k)
+        run.epoch_progress = clocks[k].spent(per_member[k], pack=len(members))
+        if save:
+            run.save(member.generator.get_state())
 
 
 def _load_optimizer(optimizer: Any, scheduler: Any, members: list[_Member]) -> None:
@@ -610,6 +643,6 @@ __all__ = [
     "clip_per_member",
     "pack_key",
     "pack_step",
-    "saved_epochs",
+    "saved_steps",
     "train_pack",
 ]

@@ -5,14 +5,19 @@ gradient clipping at 0.25, MSE on the actions of the real (unpadded) steps, stat
 undiscounted returns-to-go, trajectories sampled proportional to their length. After each epoch the
 checkpoint is written (atomically) and evaluated in simulation, all episodes batched, through the
 same controller adapter that ``ctrlbox run --controller dt`` uses; the learning curve goes to
-``learning_curve.json`` next to it. On the CPU a fixed seed gives the same weights every time.
+``learning_curve.json`` next to it. Inside an epoch the training state is saved every
+``CHECKPOINT_EVERY_S`` too, so a kill loses at most that much training, and a resumed run goes on
+from the step it saved exactly as if it had not stopped. On the CPU a fixed seed gives the same
+weights every time.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,6 +37,28 @@ PAPER_BATCH = {"dt": 64, "dlstm": 64, "bc": 128}
 # (resolve_precision), where bf16 is emulated and slower.
 DEFAULT_PRECISION = "bf16"
 LOSS_BLOCK = 100  # steps a point of a learning curve's loss trace averages
+# Inside an epoch the training state is saved at least this often (seconds of training), so that a
+# kill (a session's end, a power cut) loses at most this much; $CTRLBOX_CHECKPOINT_EVERY_S sets it
+# (0: after every step). An epoch's end always saves.
+CHECKPOINT_EVERY_S = 600.0
+CHECKPOINT_EVERY_ENV = "CTRLBOX_CHECKPOINT_EVERY_S"
+
+
+def checkpoint_every_s() -> float:
+    """Seconds between the saves inside an epoch: ``$CTRLBOX_CHECKPOINT_EVERY_S`` or the default."""
+    raw = os.environ.get(CHECKPOINT_EVERY_ENV, "").strip()
+    if not raw:
+        return CHECKPOINT_EVERY_S
+    try:
+        every = float(raw)
+    except ValueError:
+        every = math.nan
+    if not (math.isfinite(every) and every >= 0):
+        raise ValueError(
+            f"{CHECKPOINT_EVERY_ENV} must be a number of seconds >= 0, got {raw!r}: "
+            f"unset it for the default ({CHECKPOINT_EVERY_S:g})"
+        )
+    return every
 
 
 @dataclass
@@ -140,6 +167,10 @@ class Run:
     batch_size: int
     curve: list[dict]
     step: int
+    # Inside an epoch, what its steps so far did: their losses and the seconds they took
+    # (``train_seconds``, ``train_cpu_seconds``; a pack's member also ``pack_train_cpu_seconds``).
+    # None at an epoch's end.
+    epoch_progress: dict | None = None
 
     @property
     def out(self) -> Path:
@@ -163,20 +194,51 @@ class Run:
             "sampler_rng": json.dumps(self.sampler.rng.bit_generator.state),
             "torch_rng": torch_rng,
             "learning_curve": json.dumps(self.curve),
+            "epoch_progress": json.dumps(self.epoch_progress),
         }
 
     def save(self, torch_rng: Any, curve: bool = False) -> None:
         """Write the checkpoint (atomically) and, with ``curve``, ``learning_curve.json``."""
         from ctrlbox.learned.checkpoint import save_checkpoint
 
+        training = self.model.training
         self.model.eval()
         state = self.training_state(torch_rng)
         save_checkpoint(
             self.out, self.model.cpu(), self.model_cfg, self.meta(), training_state=state
         )
         self.model.to(self.device)
+        self.model.train(training)  # a save inside an epoch leaves dropout as it was
         if curve:
             write_json(self.out / "learning_curve.json", self.curve, indent=1)
+
+
+class EpochClock:
+    """An epoch's training so far: the losses and seconds a saved run had spent on it (``saved``,
+    its ``epoch_progress``) and what this process has added since it was made."""
+
+    def __init__(self, saved: dict | None) -> None:
+        self.saved = saved or {}
+        self.started, self.cpu_started = time.perf_counter(), time.process_time()
+
+    @property
+    def steps_before(self) -> int:
+        return len(self.saved.get("losses", []))
+
+    def spent(self, losses: Sequence[float], pack: int = 0) -> dict:
+        """The epoch so far with ``losses`` added: an ``epoch_progress``. In a pack of ``pack``
+        members a member's CPU seconds are its share, and the pack's are kept beside them."""
+        wall = time.perf_counter() - self.started
+        cpu = time.process_time() - self.cpu_started
+        saved = self.saved
+        out = {
+            "losses": [*saved.get("losses", []), *map(float, losses)],
+            "train_seconds": saved.get("train_seconds", 0.0) + wall,
+            "train_cpu_seconds": saved.get("train_cpu_seconds", 0.0) + cpu / max(1, pack),
+        }
+        if pack:
+            out["pack_train_cpu_seconds"] = saved.get("pack_train_cpu_seconds", 0.0) + cpu
+        return out
 
 
 def prepare(cfg: TrainConfig, resume: bool = False) -> Run:
@@ -230,7 +292,7 @@ def prepare(cfg: TrainConfig, resume: bool = False) -> Run:
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: min((s + 1) / warmup, 1.0))
     batch_size = cfg.batch_size or PAPER_BATCH[cfg.model]
     curve: list[dict] = []
-    step = 0
+    step, progress = 0, None
     if resume:
         saved, _, meta = load_checkpoint(out, expect_kind=cfg.model, expect_task=info["task"])
         state = load_training_state(out)
@@ -242,9 +304,17 @@ def prepare(cfg: TrainConfig, resume: bool = False) -> Run:
         sampler.rng.bit_generator.state = json.loads(state["sampler_rng"])
         torch.set_rng_state(state["torch_rng"])
         curve, step = json.loads(state["learning_curve"]), int(meta["step"])
+        progress = json.loads(state.get("epoch_progress", "null")) or None
+        inside = step % cfg.steps_per_epoch
+        if len((progress or {}).get("losses", [])) != inside:
+            raise ValueError(
+                f"{out} holds step {step}, {inside} steps into an epoch of "
+                f"{cfg.steps_per_epoch}, but not their losses: it was saved with another "
+                "--steps-per-epoch; resume it with that, or train afresh in another --out"
+            )
     return Run(
         cfg, device, precision, info, norm, target_return, model, model_cfg, sampler, optimizer,
-        scheduler, batch_size, curve, step,
+        scheduler, batch_size, curve, step, progress,
     )  # fmt: skip
 
 
@@ -307,12 +377,14 @@ def train(
 
     run = prepare(cfg, resume)
     model = run.model
+    every = checkpoint_every_s()
     first_epoch = run.step // cfg.steps_per_epoch
     for epoch in range(first_epoch, cfg.epochs):
         model.train()
-        losses = []
-        started, cpu_started = time.perf_counter(), time.process_time()
-        for _ in range(cfg.steps_per_epoch):
+        clock = EpochClock(run.epoch_progress)  # a resumed epoch's steps so far, and from here
+        losses: list[float] = []
+        saved = time.monotonic()
+        while clock.steps_before + len(losses) < cfg.steps_per_epoch:
             batch = run.sampler.batch(run.batch_size)
             losses.append(
                 train_step(
@@ -328,11 +400,24 @@ def train(
             run.step += 1
             if on_step is not None:
                 on_step(run.step, losses[-1])
-        train_s, train_cpu_s = time.perf_counter() - started, time.process_time() - cpu_started
+            inside = clock.steps_before + len(losses) < cfg.steps_per_epoch
+            if inside and time.monotonic() - saved >= every:
+                run.epoch_progress = clock.spent(losses)
+                run.save(torch.get_rng_state())
+                saved = time.monotonic()
+        timing = clock.spent(losses)
+        run.epoch_progress = None
         run.save(torch.get_rng_state())
         if on_eval is not None:
             on_eval(epoch + 1)
-        row = evaluation_row(run, epoch, losses, train_s, train_cpu_s, eval_batch_size)
+        row = evaluation_row(
+            run,
+            epoch,
+            timing["losses"],
+            timing["train_seconds"],
+            timing["train_cpu_seconds"],
+            eval_batch_size,
+        )
         run.curve.append(row)
         run.save(torch.get_rng_state(), curve=True)
         if on_epoch is not None:

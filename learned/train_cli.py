@@ -26,7 +26,7 @@ from typing import Annotated, Any
 import typer
 
 import ctrlbox.values as values
-from ctrlbox.console import err_console, fail
+from ctrlbox.console import duration, err_console, fail
 
 # Help beyond a field's comment in TrainConfig (the comment is used for the others).
 HELP = {
@@ -208,10 +208,21 @@ def _resume_hint(out: Path) -> str:
     try:
         step = checkpoint_info(out)["meta"].get("step", 0)
     except CheckpointError:
-        return f"nothing was saved (no epoch finished); {out} holds no checkpoint"
+        return f"nothing was saved yet; {out} holds no checkpoint"
     argv = [a for a in sys.argv[1:] if a != "--resume"]
     again = shlex.join(["ctrlbox", *argv, "--resume"])
-    return f"the checkpoint in {out} holds step {step} (the last finished epoch); continue: {again}"
+    return f"the checkpoint in {out} holds step {step} ({_saved_every()}); continue: {again}"
+
+
+def _saved_every() -> str:
+    """How often training saves, as the interrupted-run messages say it."""
+    from ctrlbox.learned.train import checkpoint_every_s
+
+    try:
+        every = checkpoint_every_s()
+    except ValueError:  # a wrong $CTRLBOX_CHECKPOINT_EVERY_S was refused at the start
+        return "saved at each epoch's end"
+    return f"saved at each epoch's end and every {duration(every)} of training"
 
 
 def _train(**given: Any) -> None:
@@ -337,7 +348,7 @@ def _train_seeds(cfg: Any, seeds: list[int], resume: bool, task: str, device: st
                 on_epoch=on_epoch,
             )
     except KeyboardInterrupt:
-        fail(f"interrupted: each seed's last finished epoch is saved; continue: {again}", code=130)
+        fail(f"interrupted: each seed's training is {_saved_every()}; continue: {again}", code=130)
     except (ValueError, FileNotFoundError, CheckpointError, PackError) as exc:
         fail(str(exc))
     except OSError as exc:
@@ -352,7 +363,7 @@ def _train_seeds(cfg: Any, seeds: list[int], resume: bool, task: str, device: st
 
 def _build_train() -> Any:
     """The ``train`` command, its options generated from TrainConfig's fields."""
-    from ctrlbox.learned.train import TrainConfig
+    from ctrlbox.learned.train import CHECKPOINT_EVERY_S, TrainConfig
 
     hints = typing.get_type_hints(TrainConfig)
     params, annotations = [], {}
@@ -405,6 +416,9 @@ def _build_train() -> Any:
     train.__annotations__ = {**annotations, "return": None}
     train.__doc__ = """Train a DT, DLSTM or BC policy offline; checkpoint and evaluate each epoch.
 
+    The training state is saved at each epoch's end and every {every} of training inside an
+    epoch ($CTRLBOX_CHECKPOINT_EVERY_S sets it): --resume goes on from there as if never stopped.
+
     Every option is a field of TrainConfig with its default. Example, on the dataset that
     README's `ctrlbox collect --task stabilize --behavior lqr --action-noise 0.5 --episodes 200
     --name lqr-noisy` makes:
@@ -412,7 +426,7 @@ def _build_train() -> Any:
     \b
     ctrlbox train --model dlstm --dataset ctrlbox/stabilize/lqr-noisy-v0 \\
         --warmup-steps 1000 --out runs/dlstm
-    """
+    """.replace("{every}", duration(CHECKPOINT_EVERY_S))
     return train
 
 

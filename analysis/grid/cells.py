@@ -2,7 +2,8 @@
 
 A cell's result is one JSON file, ``RESULTS/BUDGET/CELL.json``, written atomically when the cell
 is done: a killed grid leaves no half result. Its checkpoint folder, ``RUNS/BUDGET/CELL``, holds
-the training state after every epoch, so a rerun resumes a half-trained cell at its last epoch;
+the training state after every epoch and every ``CHECKPOINT_EVERY_S`` inside one
+(ctrlbox.learned.train), so a rerun resumes a half-trained cell at the step it saved last;
 a cell whose result exists is skipped (``force`` trains it again). A cell is locked while it
 trains (an exclusive ``flock`` on ``RUNS/BUDGET/.CELL.running``, which holds the trainer's pid):
 a second grid on the same folders skips it, naming that pid, and trains the others.
@@ -111,7 +112,8 @@ def cell_state(
     results: Path, runs: Path, budget: Budget, cell: Cell, precision: str = "fp32"
 ) -> dict[str, Any]:
     """done / damaged (a result file that cannot be used: ``error`` says why) / running /
-    partial (epochs saved, nobody training) / missing, with what is known."""
+    partial (training saved, nobody training) / missing, with what is known: ``steps`` saved
+    (inside an epoch too) and ``epochs`` finished."""
     from ctrlbox.analysis.result_files import DamagedFileError, load_result, read_bytes, read_json
 
     try:
@@ -121,17 +123,17 @@ def cell_state(
     if result is not None:
         return {"state": "done", "result": result}
     ckpt = checkpoint_path(runs, budget, cell, precision)
-    curve = None  # what a half-trained cell has saved (bounded reads: a pipe never blocks)
-    with contextlib.suppress(DamagedFileError):
-        curve = read_json(ckpt / "learning_curve.json")
-    epochs = len(curve) if isinstance(curve, list) else 0
+    steps = 0  # what a half-trained cell has saved (bounded reads: a pipe never blocks)
+    with contextlib.suppress(DamagedFileError, AttributeError, TypeError, ValueError):
+        steps = max(0, int(read_json(ckpt / "config.json")["meta"].get("step", 0)))
+    epochs = steps // budget.steps_per_epoch  # finished epochs
     try:
         pid = max(0, int(read_bytes(running_marker(ckpt), 64) or b"0"))
     except (DamagedFileError, ValueError):
         pid = 0
     if pid and _pid_alive(pid):
-        return {"state": "running", "epochs": epochs, "pid": pid}
-    return {"state": "partial" if epochs else "missing", "epochs": epochs}
+        return {"state": "running", "epochs": epochs, "steps": steps, "pid": pid}
+    return {"state": "partial" if steps else "missing", "epochs": epochs, "steps": steps}
 
 
 # ---------------------------------------------------------------------- locks and folders

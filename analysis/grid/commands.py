@@ -158,7 +158,8 @@ def run_cmd(
     A result names the commit of the code that made it: the grid refuses to train code with
     uncommitted changes (changes to the result folders aside) unless --allow-dirty is given.
 
-    A cell whose result exists is skipped; a killed grid resumes each cell at its last epoch.
+    A cell whose result exists is skipped; a killed grid resumes each cell where it saved last
+    (each epoch's end, and inside an epoch as often as `ctrlbox train --help` says).
     Cells of one model, shape and budget train in packs (--pack) as one ensemble: each writes
     its own checkpoint and result, as alone, with its share of the pack's CPU time.
     Two grids on the same folders share the work: a cell that another one trains is skipped.
@@ -268,7 +269,7 @@ def run_cmd(
     except KeyboardInterrupt:
         err_console.print(
             f"interrupted: {sum(r[1] == 'done' for r in rows)} cells finished and written; "
-            "the others resume at their last epoch when you run the same command again"
+            "the others resume where they saved last when you run the same command again"
         )
         raise typer.Exit(143 if terminated_by else 130) from None
     except EngineError as exc:
@@ -347,7 +348,7 @@ def status_cmd(
                 res = s["result"]
                 row.update(mean=res["mean"], std=res["std"], cpu_s=res["train_cpu_seconds"])
             elif s["state"] != "damaged":
-                row["epochs"] = s.get("epochs", 0)
+                row.update(epochs=s.get("epochs", 0), steps=s.get("steps", 0))
             if c.id in damaged:
                 row["damaged"] = damaged[c.id]
             out.append(row)
@@ -375,8 +376,8 @@ def status_cmd(
             current = c.table
         state = s["state"]
         label = f"[{colour[state]}]{state}[/]"
-        if state in ("running", "partial"):
-            label += f" {s['epochs']}/{chosen.epochs}"
+        if state in ("running", "partial"):  # epochs saved, with a saved epoch's part
+            label += f" {s['steps'] / chosen.steps_per_epoch:.3g}/{chosen.epochs}"
         ret = cpu = ""
         if state == "done":
             res = s["result"]

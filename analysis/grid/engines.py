@@ -125,7 +125,7 @@ def _run_local(packs: list[tuple[CellJob, ...]], workers: int, finish: Done) -> 
     except BaseException:  # KeyboardInterrupt (SIGINT, SIGTERM) or a failure of our own
         for process in list((getattr(pool, "_processes", None) or {}).values()):
             with contextlib.suppress(OSError):
-                process.kill()  # the cells resume at their last epoch
+                process.kill()  # the cells resume where they saved last
         raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)

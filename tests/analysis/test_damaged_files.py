@@ -374,3 +374,28 @@ def test_a_good_statistics_file_and_a_damaged_paper_values_file(grid, tmp_path):
     assert inputs.datasets["clean"]["episodes"] == 500
     assert list(inputs.damaged) == [paper] and "is not valid TOML" in inputs.damaged[paper]
     assert inputs.paper == {}
+
+
+def test_a_cell_saved_inside_an_epoch_is_partial_with_its_steps(grid, tmp_path):
+    """A checkpoint saved inside an epoch (its meta's step) is a partial cell, before any epoch
+    finished too; a damaged checkpoint config is a missing cell, not a traceback."""
+    from ctrlbox.analysis.grid.cells import checkpoint_path
+
+    exp, results = grid
+    cell = next(c for c in exp.cells if c.id == CELL)
+    result_path(results, exp.budget("cpu"), cell).unlink()
+    ckpt = checkpoint_path(tmp_path / "runs", exp.budget("cpu"), cell)
+    ckpt.mkdir(parents=True)
+    config = ckpt / "config.json"
+    base = ["grid", "status", str(exp.path), "--budget", "cpu", "--results", str(results)]
+    base += ["--runs", str(tmp_path / "runs"), "--precision", "fp32"]
+    for step, epochs, shown in ((1500, 0, "partial 0.5/2"), (4500, 1, "partial 1.5/2")):
+        config.write_text(json.dumps({"meta": {"step": step}}))
+        state = cell_state(results, tmp_path / "runs", exp.budget("cpu"), cell)
+        assert (state["state"], state["steps"], state["epochs"]) == ("partial", step, epochs)
+        p = ctrlbox(*base)
+        assert p.returncode == 0, p.stderr
+        assert shown in next(line for line in p.stdout.splitlines() if CELL in line)
+        assert "3 done, 0 running, 1 partial, 0 missing of 4 cells" in p.stdout
+    config.write_text('{"meta": {"step": "many"')
+    assert cell_state(results, tmp_path / "runs", exp.budget("cpu"), cell)["state"] == "missing"

@@ -190,6 +190,40 @@ def test_a_member_resumes_alone_and_a_killed_pack_resumes(dataset, tmp_path, bat
     assert [r["pack_size"] for r in curves[1]] == [1, 2]
 
 
+def test_members_killed_inside_epochs_at_different_steps_resume_as_a_pack(
+    dataset, tmp_path, batches, monkeypatch
+):
+    """Saved inside an epoch (here after every step), two cells stopped at different steps of
+    different epochs: the one behind catches up alone across its epoch's end, then both go on
+    together, and every loss and epoch row is the uninterrupted lone cell's."""
+    from ctrlbox.learned.pack import saved_steps, train_pack
+    from ctrlbox.learned.train import train
+
+    lone = lone_runs(dataset, tmp_path, "dt", batches, seeds=(0, 1))
+    monkeypatch.setenv("CTRLBOX_CHECKPOINT_EVERY_S", "0")
+    cfgs = [config(dataset, tmp_path / "p" / f"s{s}", "dt", s) for s in (0, 1)]
+    for cfg, stop in zip(cfgs, (27, 7), strict=True):
+
+        def kill(n, loss, stop=stop):
+            if n == stop:
+                raise KeyboardInterrupt
+
+        with pytest.raises(KeyboardInterrupt):
+            train(cfg, on_step=kill)
+    assert [saved_steps(c) for c in cfgs] == [26, 6]
+    steps: list[list[float]] = []
+    curves = train_pack(cfgs, resume=True, on_step=lambda step, losses: steps.append(losses))
+    assert [len(s) for s in steps] == [1] * 20 + [2] * 14  # s1 from 6 to 26, then both
+    assert rel([s[0] for s in steps[:20]], lone[1][0][6:26]).max() <= LOSS_RTOL
+    assert rel([s[0] for s in steps[20:]], lone[0][0][26:]).max() <= LOSS_RTOL
+    assert rel([s[1] for s in steps[20:]], lone[1][0][26:]).max() <= LOSS_RTOL
+    for curve, seed in zip(curves, (0, 1), strict=True):
+        ref = lone[seed][1]
+        assert [r["epoch"] for r in curve] == [1, 2]
+        assert rel([r["loss"] for r in curve], [r["loss"] for r in ref]).max() <= LOSS_RTOL
+    assert [r["pack_size"] for r in curves[1]] == [1, 2]
+
+
 def test_cells_that_differ_in_budget_are_refused_as_a_pack(dataset, tmp_path):
     from ctrlbox.learned.pack import PackError, train_pack
 

@@ -62,6 +62,59 @@ def test_training_is_deterministic_and_resumes_to_the_same_weights(dataset, tmp_
             assert torch.equal(x, y), (other, name)
 
 
+def test_a_run_killed_inside_an_epoch_resumes_from_the_step_it_saved(
+    dataset, tmp_path, monkeypatch
+):
+    """Saves inside an epoch change nothing (dropout stays on after one: DT has dropout), and a run
+    killed between two epochs' ends, even before the first, resumes to the uninterrupted weights,
+    losses and learning curve."""
+    import torch
+
+    from ctrlbox.learned.checkpoint import load_checkpoint
+    from ctrlbox.learned.train import train
+
+    whole: list[float] = []
+    curve = train(
+        config(dataset, tmp_path / "a", model="dt"), on_step=lambda n, loss: whole.append(loss)
+    )
+    monkeypatch.setenv("CTRLBOX_CHECKPOINT_EVERY_S", "0")  # a save after every step
+
+    def kill_at(step):
+        def on_step(n, loss):
+            if n == step:
+                raise KeyboardInterrupt
+
+        return on_step
+
+    out = tmp_path / "b"
+    for stop in (7, 53):  # inside the first epoch (none finished), then inside the second
+        with pytest.raises(KeyboardInterrupt):
+            train(config(dataset, out, model="dt"), resume=stop > 7, on_step=kill_at(stop))
+        assert load_checkpoint(out)[2]["step"] == stop - 1  # the step before the kill's
+    rest: list[float] = []
+    resumed = train(
+        config(dataset, out, model="dt"), resume=True, on_step=lambda n, loss: rest.append(loss)
+    )
+    assert rest == whole[52:]
+    a, _, _ = load_checkpoint(tmp_path / "a")
+    b, _, meta = load_checkpoint(out)
+    assert meta["step"] == 80
+    for (name, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+        assert torch.equal(x, y), name
+    for key in ("loss", "loss_blocks", "returns"):
+        assert [row[key] for row in resumed] == [row[key] for row in curve], key
+    assert resumed[1]["train_seconds"] > 0 and resumed[1]["train_cpu_seconds"] > 0
+
+
+def test_a_bad_checkpoint_interval_is_refused_before_training(dataset, tmp_path, monkeypatch):
+    from ctrlbox.learned.train import train
+
+    monkeypatch.setenv("CTRLBOX_CHECKPOINT_EVERY_S", "-1")
+    with pytest.raises(ValueError, match="CTRLBOX_CHECKPOINT_EVERY_S must be a number of seconds"):
+        train(config(dataset, tmp_path / "a"))
+    assert not (tmp_path / "a" / "config.json").exists()
+
+
 def test_learned_controller_runs_in_the_loop_and_refuses_a_wrong_task(dataset, tmp_path):
     from ctrlbox.learned.train import evaluate_checkpoint, train
 
