@@ -305,6 +305,10 @@ def prepare(cfg: TrainConfig, resume: bool = False) -> Run:
         torch.set_rng_state(state["torch_rng"])
         curve, step = json.loads(state["learning_curve"]), int(meta["step"])
         progress = json.loads(state.get("epoch_progress", "null")) or None
+        if progress is not None and not (
+            isinstance(progress, dict) and isinstance(progress.get("losses"), list)
+        ):
+            raise ValueError(f"{out}: its epoch_progress is damaged: train afresh in another --out")
         inside = step % cfg.steps_per_epoch
         if len((progress or {}).get("losses", [])) != inside:
             raise ValueError(

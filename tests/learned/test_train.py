@@ -106,6 +106,31 @@ def test_a_run_killed_inside_an_epoch_resumes_from_the_step_it_saved(
     assert resumed[1]["train_seconds"] > 0 and resumed[1]["train_cpu_seconds"] > 0
 
 
+def test_a_damaged_epoch_progress_is_refused_on_resume(dataset, tmp_path, monkeypatch):
+    from ctrlbox.learned.train import train
+
+    monkeypatch.setenv("CTRLBOX_CHECKPOINT_EVERY_S", "0")
+    out = tmp_path / "a"
+
+    def kill(n, loss):
+        if n == 8:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(config(dataset, out), on_step=kill)
+    config_file = out / "config.json"
+    saved = json.loads(config_file.read_text())
+    assert len(json.loads(saved["training_state"]["epoch_progress"])["losses"]) == 7
+    for progress, reason in (
+        ("[1, 2]", "epoch_progress is damaged"),
+        ('{"losses": [0.1]}', "7 steps into an epoch of 40, but not their losses"),
+    ):
+        saved["training_state"]["epoch_progress"] = progress
+        config_file.write_text(json.dumps(saved))
+        with pytest.raises(ValueError, match=reason):
+            train(config(dataset, out), resume=True)
+
+
 def test_a_bad_checkpoint_interval_is_refused_before_training(dataset, tmp_path, monkeypatch):
     from ctrlbox.learned.train import train
 
