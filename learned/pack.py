@@ -44,7 +44,6 @@ time divided by N.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -481,9 +480,8 @@ def _train_steps(
 ) -> list[list[dict]]:
     """Train ``cfgs`` (all at the same step) as one pack up to step ``until``: evaluated at each
     epoch's end, saved inside an epoch as ``train()`` saves, and at ``until`` wherever it falls."""
-    from ctrlbox.learned.train import EpochClock, checkpoint_every_s, evaluation_row, prepare
+    from ctrlbox.learned.train import EpochClock, SaveTimer, evaluation_row, prepare
 
-    every = checkpoint_every_s()
     members = []
     for cfg, index in zip(cfgs, indices, strict=True):
         run = prepare(cfg, resume=resume)  # seeds torch's generator, as train() does
@@ -505,15 +503,15 @@ def _train_steps(
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: min((s + 1) / warmup, 1.0))
     if first.step > 0:
         _load_optimizer(optimizer, scheduler, members)
-    step = first.step
+    step, spe = first.step, cfg0.steps_per_epoch
     while step < until:
-        epoch, spe = step // cfg0.steps_per_epoch, cfg0.steps_per_epoch
+        epoch = step // spe
         end = min(until, (epoch + 1) * spe)
         ensemble.train()
         # each member's epoch so far (saved inside it by an earlier pack or run), and this one's
         clocks = [EpochClock(m.run.epoch_progress) for m in members]
         losses: list[list[float]] = []
-        saved = time.monotonic()
+        timer = SaveTimer()
         while step < end:
             batches = [m.run.sampler.batch(first.batch_size) for m in members]
             losses.append(
@@ -530,16 +528,15 @@ def _train_steps(
             step += 1
             if on_step is not None:
                 on_step(step, losses[-1])
-            if step < end and time.monotonic() - saved >= every:
+            if step < end and timer.due():
                 _save_members(members, ensemble, optimizer, scheduler, clocks, losses, step)
-                saved = time.monotonic()
         inside = step < (epoch + 1) * spe
         _save_members(members, ensemble, optimizer, scheduler, clocks, losses, step, inside)
         if inside:  # stopped inside the epoch, at another member's step
             break
         for member in members:
             run = member.run
-            epoch_so_far, run.epoch_progress = run.epoch_progress or {}, None
+            epoch_so_far, run.epoch_progress = run.epoch_progress, None  # _save_members set it
             run.save(member.generator.get_state())
             if on_eval is not None:
                 on_eval(member.index, epoch + 1)

@@ -213,6 +213,21 @@ class Run:
             write_json(self.out / "learning_curve.json", self.curve, indent=1)
 
 
+class SaveTimer:
+    """Whether a save inside an epoch is due: ``checkpoint_every_s()`` since the last one (or
+    since the timer was made, at the epoch's start)."""
+
+    def __init__(self) -> None:
+        self.every, self.last = checkpoint_every_s(), time.monotonic()
+
+    def due(self) -> bool:
+        """True once the interval has passed, and the next interval starts from now."""
+        if time.monotonic() - self.last < self.every:
+            return False
+        self.last = time.monotonic()
+        return True
+
+
 class EpochClock:
     """An epoch's training so far: the losses and seconds a saved run had spent on it (``saved``,
     its ``epoch_progress``) and what this process has added since it was made."""
@@ -381,13 +396,13 @@ def train(
 
     run = prepare(cfg, resume)
     model = run.model
-    every = checkpoint_every_s()
+    checkpoint_every_s()  # a wrong $CTRLBOX_CHECKPOINT_EVERY_S is refused before any step
     first_epoch = run.step // cfg.steps_per_epoch
     for epoch in range(first_epoch, cfg.epochs):
         model.train()
         clock = EpochClock(run.epoch_progress)  # a resumed epoch's steps so far, and from here
         losses: list[float] = []
-        saved = time.monotonic()
+        timer = SaveTimer()
         while clock.steps_before + len(losses) < cfg.steps_per_epoch:
             batch = run.sampler.batch(run.batch_size)
             losses.append(
@@ -405,10 +420,9 @@ def train(
             if on_step is not None:
                 on_step(run.step, losses[-1])
             inside = clock.steps_before + len(losses) < cfg.steps_per_epoch
-            if inside and time.monotonic() - saved >= every:
+            if inside and timer.due():
                 run.epoch_progress = clock.spent(losses)
                 run.save(torch.get_rng_state())
-                saved = time.monotonic()
         timing = clock.spent(losses)
         run.epoch_progress = None
         run.save(torch.get_rng_state())
